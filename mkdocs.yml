@@ -1,0 +1,54 @@
+site_name: numpyro_shapes
+site_description: >-
+  Galaxy shapes and cosmic shear with NumPyro: pixel-exact likelihoods, MLE/MAP,
+  analytic noise-bias correction (Hall & Taylor).
+docs_dir: docs
+strict: true
+
+theme:
+  name: material
+  features:
+    - navigation.sections
+    - content.code.copy
+
+watch:
+  - numpyro_shapes
+
+plugins:
+  - search
+  - mkdocstrings:
+      default_handler: python
+      handlers:
+        python:
+          paths: [.]
+          options:
+            docstring_style: google
+            show_source: false
+            members_order: source
+            show_signature_annotations: true
+            separate_signature: true
+
+markdown_extensions:
+  - admonition
+  - tables
+  - toc:
+      permalink: true
+  - pymdownx.superfences
+  - pymdownx.arithmatex:
+      generic: true
+
+extra_javascript:
+  - javascripts/mathjax.js
+  - https://cdn.jsdelivr.net/npm/mathjax@3/es5/tex-mml-chtml.js
+
+nav:
+  - Home: index.md
+  - Conventions: conventions.md
+  - API reference:
+      - api/index.md
+      - api/render.md
+      - api/distributions.md
+      - api/models.md
+      - api/sims.md
+      - api/shear.md
+      - api/errors.md

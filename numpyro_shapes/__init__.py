@@ -1,0 +1,33 @@
+"""numpyro_shapes: galaxy shapes and cosmic shear with NumPyro (Hall & Taylor's method).
+
+Pixel-exact elliptical-Gaussian likelihoods and the intrinsic-ellipticity prior as NumPyro
+models; MLE/MAP; the analytic noise-bias correction; shear with its m and c.
+
+Importing the package changes no global JAX setting. Derivative-based results need float64:
+call ``jax.config.update("jax_enable_x64", True)`` first.
+"""
+
+from . import distributions, errors, models, render, shear, sims
+from .distributions import EllipticityPrior, EllipticityPrior1D, UniformDisk, unit_disk
+from .errors import ShapesError, ShapesPrecisionError, ShapesShapeError, ShapesValueError
+from .models import galaxy_model
+
+__version__ = "0.1.0"
+
+__all__ = [
+    "distributions",
+    "errors",
+    "models",
+    "render",
+    "shear",
+    "sims",
+    "EllipticityPrior",
+    "EllipticityPrior1D",
+    "UniformDisk",
+    "unit_disk",
+    "galaxy_model",
+    "ShapesError",
+    "ShapesValueError",
+    "ShapesShapeError",
+    "ShapesPrecisionError",
+]

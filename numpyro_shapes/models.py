@@ -1,0 +1,273 @@
+r"""NumPyro galaxy models: latent shape parameters and the observed pixel site ``image``.
+
+The likelihood is the paper's: every pixel is Gaussian with mean the pixel-integrated model
+$I^M_i(\beta)$ (:func:`numpyro_shapes.render.gaussian_image`) and standard deviation
+$\sigma_i$ (one value, or a per-pixel map),
+
+$$
+\log p(\hat I \mid \beta) = -\sum_i \frac{[\hat I_i - I^M_i(\beta)]^2}{2\sigma_i^2}
+ - \sum_i \log\!\left(\sqrt{2\pi}\,\sigma_i\right),
+$$
+
+summed over unmasked pixels only. The latent sites are
+
+| site | when | support | default prior |
+| --- | --- | --- | --- |
+| ``e`` (shape ``(2,)``) | ``free="e"`` | unit disk | :class:`~numpyro_shapes.distributions.UniformDisk` (ML) |
+| ``e1`` or ``e2`` (scalar) | ``free="e1"`` / ``"e2"`` | $(-1, 1)$ | ``Uniform(-1, 1)`` (ML) |
+| ``size`` | ``size`` is a Distribution | user's | user's |
+| ``flux`` | ``flux`` is a Distribution | user's | user's |
+| ``centroid`` (``(2,)``, offset from the stamp centre, pixels of ``pixel_scale``) | ``centroid`` is a Distribution | user's | user's |
+
+A flat prior on the ellipticity makes the posterior mode the maximum-likelihood estimate; an
+:class:`~numpyro_shapes.distributions.EllipticityPrior` makes it the paper's MAP. Any site not
+latent is fixed to the value given.
+"""
+
+from __future__ import annotations
+
+from typing import Any, Sequence
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import numpyro
+import numpyro.distributions as dist
+from numpyro.distributions import Distribution
+
+from .distributions import UniformDisk
+from .errors import (
+    ShapesShapeError,
+    ShapesValueError,
+    check_ellipticity,
+    check_finite,
+    check_image,
+    check_positive,
+    is_concrete,
+)
+from .render import DEFAULT_QUAD_ORDER, flux_from_peak, gaussian_image, quad_order_for
+
+__all__ = ["galaxy_model", "render_mean", "FREE_CHOICES"]
+
+#: Allowed values of ``galaxy_model(free=...)``.
+FREE_CHOICES = ("e", "e1", "e2")
+
+
+def render_mean(
+    e: jax.Array,
+    size: jax.Array,
+    flux: jax.Array,
+    centroid: jax.Array,
+    *,
+    shape: Sequence[int],
+    psf_sigma: float | None = None,
+    pixel_scale: float = 1.0,
+    quad_order: int = DEFAULT_QUAD_ORDER,
+) -> jax.Array:
+    """Model image for any batch of galaxies (broadcast over leading axes).
+
+    Args:
+        e: ``(..., 2)`` ellipticities.
+        size: ``(...)`` sizes.
+        flux: ``(...)`` total fluxes.
+        centroid: ``(..., 2)`` offsets ``(dx, dy)`` from the stamp centre, in units of
+            ``pixel_scale``.
+        shape: stamp ``(ny, nx)``.
+        psf_sigma: Gaussian PSF width or ``None``.
+        pixel_scale: pixel size.
+        quad_order: Gauss–Legendre nodes per pixel (static).
+
+    Returns:
+        ``(..., ny, nx)`` pixel-integrated model images.
+    """
+    ny, nx = (int(s) for s in shape)
+    c0 = jnp.array([0.5 * nx * pixel_scale, 0.5 * ny * pixel_scale])
+
+    def one(e_, s_, f_, c_):
+        return gaussian_image(
+            e_, s_, f_, shape=(ny, nx), center=c0 + c_, psf_sigma=psf_sigma,
+            pixel_scale=pixel_scale, quad_order=quad_order,
+        )
+
+    return jnp.vectorize(one, signature="(2),(),(),(2)->(ny,nx)")(e, size, flux, centroid)
+
+
+def _site_or_value(name: str, value: Any) -> jax.Array:
+    """A latent site when ``value`` is a Distribution, else the fixed value."""
+    if isinstance(value, Distribution):
+        return numpyro.sample(name, value)
+    return jnp.asarray(value)
+
+
+def galaxy_model(
+    image: jax.Array | None = None,
+    *,
+    noise_sigma: jax.Array,
+    shape: Sequence[int] | None = None,
+    prior: Distribution | None = None,
+    free: str = "e",
+    e_fixed: jax.Array = (0.0, 0.0),
+    size: float | Distribution = 1.2,
+    flux: float | Distribution | None = None,
+    peak: float | None = None,
+    centroid: jax.Array | Distribution | None = None,
+    psf_sigma: float | None = None,
+    pixel_scale: float = 1.0,
+    mask: jax.Array | None = None,
+    quad_order: int | None = None,
+) -> None:
+    r"""Elliptical-Gaussian galaxy with Gaussian pixel noise, as a NumPyro model.
+
+    ``image=None`` simulates (the ``image`` site is sampled); ``image=x`` conditions on ``x``.
+    Works with ``numpyro.handlers`` (seed, trace, condition, substitute), ``Predictive``,
+    ``MCMC`` and inside a ``numpyro.plate`` over galaxies (then ``image`` is ``(n, ny, nx)``).
+
+    The observation site is ``image ~ Normal(I^M(β), σ).mask(mask).to_event(2)``: the bias
+    engine reads its mean and ``σ`` from a trace.
+
+    Args:
+        image: observed stamp ``image[y, x]`` (or a batch inside a plate), or ``None``.
+        noise_sigma: pixel noise standard deviation ``σ_n`` (> 0): a scalar, a ``(ny, nx)``
+            map, or anything broadcasting against the image batch.
+        shape: ``(ny, nx)`` when simulating (default: from ``image``, else from a
+            ``noise_sigma`` map, else ``(10, 10)``).
+        prior: prior on the free ellipticity. ``None`` is flat (so the mode is the MLE):
+            :class:`~numpyro_shapes.distributions.UniformDisk` for ``free="e"``,
+            ``Uniform(-1, 1)`` for one component. For the MAP use
+            :class:`~numpyro_shapes.distributions.EllipticityPrior` (2-D) or
+            :class:`~numpyro_shapes.distributions.EllipticityPrior1D` (1-D).
+        free: ``"e"`` (both components, site ``e``) or ``"e1"``/``"e2"`` (site of that
+            name; the other component is fixed to its value in ``e_fixed``).
+        e_fixed: ``(e1, e2)`` used for the fixed component in the 1-D models.
+        size: scale length $r$ (fixed value) or a Distribution (latent site ``size``).
+        flux: total flux $S_T$ (fixed, held constant as $e$ varies, as in the paper's
+            bias functions $b(e, r^2, S_T)$) or a Distribution (site ``flux``).
+        peak: alternative to ``flux``: fixed peak surface brightness $I_0$, so that
+            $S_T = \pi r^2\sqrt{1-|e|^2}\,I_0$ follows the model's $e$ and $r$. Give exactly
+            one of ``flux`` and ``peak``.
+        centroid: offset ``(dx, dy)`` from the stamp centre (fixed; default ``(0, 0)``) or
+            a Distribution with event shape ``(2,)`` (site ``centroid``).
+        psf_sigma: Gaussian PSF width, or ``None``.
+        pixel_scale: pixel size (in the units of ``size`` and ``centroid``).
+        mask: boolean ``(ny, nx)`` map, ``True`` where a pixel is used (default all).
+        quad_order: Gauss–Legendre nodes per pixel (static). Default: enough for every
+            $|e| \le 0.95$ at the fixed ``size`` (see
+            :func:`~numpyro_shapes.render.quad_order_for`), or
+            :data:`~numpyro_shapes.render.DEFAULT_QUAD_ORDER` when ``size`` is latent.
+
+    Raises:
+        ShapesValueError: bad ``free``, both/neither of ``flux``/``peak``, ``noise_sigma``
+            not > 0, a NaN pixel, a fixed ``|e| >= 1`` or ``size <= 0``.
+        ShapesShapeError: image not 2-D/3-D, or ``noise_sigma``/``mask`` not broadcasting to
+            the stamp.
+    """
+    if free not in FREE_CHOICES:
+        raise ShapesValueError(f"free must be one of {FREE_CHOICES}, got {free!r}")
+    if (flux is None) == (peak is None):
+        raise ShapesValueError(
+            "give exactly one of flux (total flux S_T, held fixed) and peak (peak surface "
+            f"brightness I0, flux follows e); got flux={flux!r}, peak={peak!r}"
+        )
+    shape = _stamp_shape(image, noise_sigma, shape)
+    _validate(image, noise_sigma, shape, mask, e_fixed, size, flux, peak, psf_sigma, pixel_scale)
+    if quad_order is None:
+        quad_order = _default_quad_order(size, psf_sigma, pixel_scale)
+
+    # --- ellipticity -------------------------------------------------------------------
+    if free == "e":
+        e_prior = UniformDisk() if prior is None else prior
+        if e_prior.event_shape != (2,):
+            raise ShapesValueError(
+                f"prior for free='e' must have event_shape (2,) (e.g. EllipticityPrior), got {e_prior.event_shape}"
+            )
+        e = numpyro.sample("e", e_prior)
+    else:
+        e_prior = dist.Uniform(-1.0, 1.0) if prior is None else prior
+        if e_prior.event_shape != ():
+            raise ShapesValueError(
+                f"prior for free={free!r} must be scalar (e.g. EllipticityPrior1D), got event_shape {e_prior.event_shape}"
+            )
+        ei = numpyro.sample(free, e_prior)
+        ej = jnp.broadcast_to(jnp.asarray(e_fixed, dtype=jnp.result_type(ei, float))[1 if free == "e1" else 0], jnp.shape(ei))
+        e = jnp.stack([ei, ej] if free == "e1" else [ej, ei], axis=-1)
+
+    # --- nuisance parameters -----------------------------------------------------------
+    r = _site_or_value("size", size)
+    if peak is not None:
+        s_t = flux_from_peak(e, r, jnp.asarray(peak))
+    else:
+        s_t = _site_or_value("flux", flux)
+    xc = _site_or_value("centroid", (0.0, 0.0) if centroid is None else centroid)
+
+    batch = jnp.broadcast_shapes(jnp.shape(e)[:-1], jnp.shape(r), jnp.shape(s_t), jnp.shape(xc)[:-1])
+    mean = render_mean(
+        jnp.broadcast_to(e, batch + (2,)),
+        jnp.broadcast_to(r, batch),
+        jnp.broadcast_to(s_t, batch),
+        jnp.broadcast_to(xc, batch + (2,)),
+        shape=shape, psf_sigma=psf_sigma, pixel_scale=pixel_scale, quad_order=quad_order,
+    )
+
+    # --- observation -------------------------------------------------------------------
+    noise = dist.Normal(mean, jnp.asarray(noise_sigma, dtype=mean.dtype))
+    if mask is not None:
+        noise = noise.mask(jnp.asarray(mask, dtype=bool))
+    numpyro.sample("image", noise.to_event(2), obs=image)
+
+
+def _stamp_shape(image, noise_sigma, shape) -> tuple[int, int]:
+    if image is not None:
+        s = check_image("image", image)
+        img_shape = tuple(s[-2:])
+        if shape is not None and tuple(int(v) for v in shape) != img_shape:
+            raise ShapesShapeError(f"shape {tuple(shape)} does not match image shape {img_shape}")
+        return img_shape
+    if shape is not None:
+        ny, nx = (int(v) for v in shape)
+        if ny < 1 or nx < 1:
+            raise ShapesShapeError(f"shape must have ny, nx >= 1, got {tuple(shape)!r}")
+        return ny, nx
+    if jnp.ndim(noise_sigma) >= 2:
+        return tuple(int(v) for v in jnp.shape(noise_sigma)[-2:])
+    return (10, 10)
+
+
+def _validate(image, noise_sigma, shape, mask, e_fixed, size, flux, peak, psf_sigma, pixel_scale):
+    stamp = tuple(shape)
+    check_positive("noise_sigma", noise_sigma)
+    try:
+        jnp.broadcast_shapes(jnp.shape(noise_sigma), stamp)
+    except ValueError:
+        raise ShapesShapeError(
+            f"noise_sigma of shape {jnp.shape(noise_sigma)} does not broadcast to the stamp {stamp}"
+        ) from None
+    if mask is not None:
+        try:
+            jnp.broadcast_shapes(jnp.shape(mask), stamp)
+        except ValueError:
+            raise ShapesShapeError(f"mask of shape {jnp.shape(mask)} does not broadcast to the stamp {stamp}") from None
+    if image is not None and is_concrete(image, noise_sigma):
+        try:
+            jnp.broadcast_shapes(jnp.shape(noise_sigma), jnp.shape(image))
+        except ValueError:
+            raise ShapesShapeError(
+                f"noise_sigma of shape {jnp.shape(noise_sigma)} does not broadcast to image {jnp.shape(image)}"
+            ) from None
+    check_ellipticity("e_fixed", e_fixed)
+    if not isinstance(size, Distribution):
+        check_positive("size", size)
+    if flux is not None and not isinstance(flux, Distribution):
+        check_finite("flux", flux)
+    if peak is not None:
+        check_finite("peak", peak)
+    check_positive("psf_sigma", psf_sigma, allow_none=True)
+    check_positive("pixel_scale", pixel_scale)
+
+
+def _default_quad_order(size, psf_sigma, pixel_scale) -> int:
+    """Nodes enough for every |e| <= 0.95 at a fixed, concrete size; else the default."""
+    if isinstance(size, Distribution) or not is_concrete(size, psf_sigma):
+        return DEFAULT_QUAD_ORDER
+    worst = np.array([[0.95, 0.0], [0.95 / np.sqrt(2.0), 0.95 / np.sqrt(2.0)]])
+    sizes = np.broadcast_to(np.min(np.asarray(size, float)), (2,))
+    return max(DEFAULT_QUAD_ORDER, quad_order_for(worst, sizes, psf_sigma=psf_sigma, pixel_scale=pixel_scale))

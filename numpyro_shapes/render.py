@@ -1,0 +1,378 @@
+r"""Pixel-integrated elliptical Gaussian galaxies (and their continuum limit).
+
+The galaxy is the paper's elliptical Gaussian with total flux $S$ and covariance
+
+$$
+Q(e, r) = \frac{r^2}{2}\begin{pmatrix} 1+e_1 & e_2 \\ e_2 & 1-e_1 \end{pmatrix},
+\qquad \det Q = \frac{r^4}{4}(1-|e|^2),
+$$
+
+optionally convolved with a Gaussian PSF, which adds $\sigma_\mathrm{psf}^2 \mathbb{1}$ to $Q$:
+$C = Q + \sigma_\mathrm{psf}^2 \mathbb{1}$. The surface brightness is
+$I(\mathbf{x}) = S\,\mathcal{N}(\mathbf{x}; \mathbf{x}_c, C)$.
+
+A model pixel is the *integral* of $I$ over the pixel (pixel-edge coordinates: pixel
+``[iy, ix]`` covers $x \in [ix, ix+1)$, $y \in [iy, iy+1)$ in units of ``pixel_scale``).
+The integral is done exactly along one axis and by Gauss–Legendre quadrature along the other:
+with $q$ the quadrature axis and $a$ the analytic one,
+
+$$
+P_{ja} = S \int_{q_j}^{q_{j+1}} \mathcal{N}(q; c_q, C_{qq})
+\left[\Phi\!\left(\frac{a_{i+1} - m(q)}{s}\right) - \Phi\!\left(\frac{a_i - m(q)}{s}\right)\right] dq,
+$$
+
+$$
+m(q) = c_a + \frac{C_{qa}}{C_{qq}}(q - c_q), \qquad s^2 = \frac{\det C}{C_{qq}},
+$$
+
+which is the bivariate normal probability of the pixel rectangle written as a marginal times a
+conditional. The quadrature axis is the one with the larger marginal variance, so the
+remaining integrand is as smooth as the profile allows. Everything is pure ``jnp``:
+``jit``/``vmap``-able and differentiable to any order (the bias engine takes four derivatives).
+"""
+
+from __future__ import annotations
+
+import math
+from typing import NamedTuple, Sequence
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax.scipy.special import erf
+
+from .errors import (
+    ShapesShapeError,
+    ShapesValueError,
+    check_ellipticity,
+    check_finite,
+    check_positive,
+    is_concrete,
+)
+
+__all__ = [
+    "covariance",
+    "flux_from_peak",
+    "peak_from_flux",
+    "stamp_center",
+    "gaussian_image",
+    "surface_brightness",
+    "quad_order_for",
+    "ContinuumNodes",
+    "continuum_nodes",
+    "gaussian_continuum",
+    "DEFAULT_QUAD_ORDER",
+    "MAX_QUAD_ORDER",
+]
+
+#: Gauss–Legendre nodes per pixel used when the profile's width cannot be inspected (under
+#: ``jit``) and none is given. Enough for the paper's galaxies (r = 1.2 px) at any |e| <= 0.95
+#: to 1e-10 of the peak pixel; see :func:`quad_order_for` for narrower profiles.
+DEFAULT_QUAD_ORDER = 16
+#: Largest node count :func:`quad_order_for` returns.
+MAX_QUAD_ORDER = 64
+
+_SQRT2 = math.sqrt(2.0)
+
+
+def covariance(e: jax.Array, size: jax.Array, psf_sigma: jax.Array | None = None) -> jax.Array:
+    r"""Covariance of the (PSF-convolved) profile, $C = Q(e, r) + \sigma_\mathrm{psf}^2 \mathbb{1}$.
+
+    Args:
+        e: ellipticity (distortion) ``(..., 2)``.
+        size: the paper's scale length $r$, ``(...)``.
+        psf_sigma: Gaussian PSF width, or ``None`` for no PSF.
+
+    Returns:
+        ``(..., 2, 2)`` covariance, ordered (x, y).
+    """
+    e = jnp.asarray(e)
+    size = jnp.asarray(size)
+    e1, e2 = e[..., 0], e[..., 1]
+    half_r2 = 0.5 * size**2
+    cxx = half_r2 * (1.0 + e1)
+    cyy = half_r2 * (1.0 - e1)
+    cxy = half_r2 * e2
+    if psf_sigma is not None:
+        p2 = jnp.asarray(psf_sigma) ** 2
+        cxx = cxx + p2
+        cyy = cyy + p2
+    row0 = jnp.stack([cxx, cxy], axis=-1)
+    row1 = jnp.stack([cxy, cyy], axis=-1)
+    return jnp.stack([row0, row1], axis=-2)
+
+
+def flux_from_peak(e: jax.Array, size: jax.Array, peak: jax.Array = 1.0) -> jax.Array:
+    r"""Total flux for peak surface brightness $I_0$: $S_T = 2\pi\sqrt{\det Q}\,I_0 = \pi r^2\sqrt{1-|e|^2}\,I_0$.
+
+    The paper fixes $I_0 = 1$ (intrinsic profile, before any PSF).
+    """
+    e = jnp.asarray(e)
+    mod2 = jnp.sum(e**2, axis=-1)
+    return jnp.pi * jnp.asarray(size) ** 2 * jnp.sqrt(1.0 - mod2) * peak
+
+
+def peak_from_flux(e: jax.Array, size: jax.Array, flux: jax.Array) -> jax.Array:
+    r"""Peak surface brightness $I_0 = S_T / (2\pi\sqrt{\det Q})$ (inverse of :func:`flux_from_peak`)."""
+    return flux / flux_from_peak(e, size, 1.0)
+
+
+def stamp_center(shape: Sequence[int], pixel_scale: float = 1.0) -> jax.Array:
+    """Default centroid ``(x, y) = (nx/2, ny/2) * pixel_scale`` in pixel-edge coordinates.
+
+    For an even stamp this is the corner shared by the four central pixels (GalSim's
+    ``image.true_center``); for an odd stamp, the centre of the central pixel.
+    """
+    ny, nx = shape
+    return jnp.array([0.5 * nx * pixel_scale, 0.5 * ny * pixel_scale])
+
+
+def surface_brightness(
+    x: jax.Array,
+    y: jax.Array,
+    e: jax.Array,
+    size: jax.Array,
+    flux: jax.Array,
+    *,
+    center: jax.Array = (0.0, 0.0),
+    psf_sigma: jax.Array | None = None,
+) -> jax.Array:
+    r"""Surface brightness $I(x, y) = S\,\mathcal{N}((x, y); \mathbf{x}_c, C)$ at points (broadcast)."""
+    c = covariance(e, size, psf_sigma)
+    det = c[..., 0, 0] * c[..., 1, 1] - c[..., 0, 1] ** 2
+    dx = x - center[0]
+    dy = y - center[1]
+    chi2 = (c[..., 1, 1] * dx**2 - 2.0 * c[..., 0, 1] * dx * dy + c[..., 0, 0] * dy**2) / det
+    return flux * jnp.exp(-0.5 * chi2) / (2.0 * jnp.pi * jnp.sqrt(det))
+
+
+def _integrand_width(e, size, psf_sigma, pixel_scale) -> float:
+    """Smallest length scale (pixels) of the quadrature integrand, for concrete inputs."""
+    # Pure numpy on purpose: jnp ops inside an outer jit trace are staged even on constants.
+    e = np.asarray(e, float).reshape(-1, 2)
+    half_r2 = 0.5 * np.asarray(size, float).reshape(-1) ** 2 / float(pixel_scale) ** 2
+    p2 = 0.0 if psf_sigma is None else float(np.min(np.asarray(psf_sigma, float))) ** 2 / float(pixel_scale) ** 2
+    cxx = half_r2 * (1.0 + e[:, 0]) + p2
+    cyy = half_r2 * (1.0 - e[:, 0]) + p2
+    cxy = half_r2 * e[:, 1] + 0.0 * cxx
+    cqq = np.maximum(cxx, cyy)
+    det = cxx * cyy - cxy**2
+    # Marginal width along q, and the scale over which the conditional erf sweeps across an
+    # edge: s / |dm/dq| = sqrt(det C_qq) / |C_qa|.
+    sweep = np.sqrt(np.maximum(det, 0.0) * cqq) / np.maximum(np.abs(cxy), 1e-300)
+    return float(np.min(np.minimum(np.sqrt(cqq), sweep)))
+
+
+def quad_order_for(
+    e: jax.Array, size: jax.Array, *, psf_sigma: float | None = None, pixel_scale: float = 1.0
+) -> int:
+    """Gauss–Legendre nodes per pixel that render this profile to <= 1e-10 of its peak pixel.
+
+    The rule ``ceil(1.5 / w) + 6`` (``w`` the narrowest scale of the integrand, in pixels),
+    capped at :data:`MAX_QUAD_ORDER`, was calibrated against 4x more nodes over
+    |e| <= 0.95, size >= 0.5 px (``tests/test_render.py`` proves it on that domain).
+
+    Args:
+        e: concrete ellipticity (any batch shape, ``(..., 2)``); the worst galaxy decides.
+        size: concrete size(s).
+        psf_sigma: Gaussian PSF width, or ``None``.
+        pixel_scale: pixel size in the units of ``size``.
+    """
+    w = _integrand_width(e, size, psf_sigma, pixel_scale)
+    return int(min(MAX_QUAD_ORDER, math.ceil(1.5 / w) + 6))
+
+
+def _phi_diff(edges: jax.Array, m: jax.Array, s: jax.Array) -> jax.Array:
+    """Φ((a_{i+1}-m)/s) - Φ((a_i-m)/s) for every conditional mean m (last axis: pixels)."""
+    z = (edges - m[..., None]) / (s * _SQRT2)
+    cdf = 0.5 * erf(z)
+    return cdf[..., 1:] - cdf[..., :-1]
+
+
+def _render_square(cov: jax.Array, center: jax.Array, n: int, order: int) -> jax.Array:
+    """Unit-flux pixel integrals on an ``n x n`` grid of unit pixels, ``[y, x]``."""
+    cxx, cyy, cxy = cov[0, 0], cov[1, 1], cov[0, 1]
+    # Quadrature along the wider axis; the other is done exactly with erf.
+    swap = cxx > cyy  # True: quadrature along x
+    cqq = jnp.where(swap, cxx, cyy)
+    caa = jnp.where(swap, cyy, cxx)
+    cq = jnp.where(swap, center[0], center[1])
+    ca = jnp.where(swap, center[1], center[0])
+    det = cxx * cyy - cxy**2
+    s = jnp.sqrt(det / cqq)
+    slope = cxy / cqq
+    del caa
+
+    t, w = np.polynomial.legendre.leggauss(order)
+    t = jnp.asarray(0.5 * (t + 1.0), dtype=cov.dtype)
+    w = jnp.asarray(0.5 * w, dtype=cov.dtype)
+    edges = jnp.arange(n + 1, dtype=cov.dtype)
+    q = jnp.arange(n, dtype=cov.dtype)[:, None] + t[None, :]  # (n, order)
+    dens = jnp.exp(-0.5 * (q - cq) ** 2 / cqq) / jnp.sqrt(2.0 * jnp.pi * cqq)
+    m = ca + slope * (q - cq)
+    strips = _phi_diff(edges, m, s)  # (n, order, n): [q-pixel, node, a-pixel]
+    p_qa = jnp.einsum("jk,k,jki->ji", dens, w, strips)
+    return jnp.where(swap, p_qa.T, p_qa)
+
+
+def gaussian_image(
+    e: jax.Array,
+    size: jax.Array,
+    flux: jax.Array,
+    *,
+    shape: Sequence[int] = (10, 10),
+    center: jax.Array | None = None,
+    psf_sigma: jax.Array | None = None,
+    pixel_scale: float = 1.0,
+    quad_order: int | None = None,
+) -> jax.Array:
+    r"""Pixel-integrated elliptical Gaussian image ``image[y, x]``.
+
+    $$P_{yx} = \int_\text{pixel} S\,\mathcal{N}(\mathbf{x}; \mathbf{x}_c, Q(e, r) + \sigma_\mathrm{psf}^2\mathbb{1})\, d^2x$$
+
+    Matches ``galsim.Gaussian(sigma=(r/√2)(1-|e|²)^{1/4}, flux=S).shear(e1=e1, e2=e2)``
+    drawn with ``method='real_space'`` (``tests/test_render.py``). Write for one galaxy and
+    ``jax.vmap`` for many.
+
+    Args:
+        e: ellipticity (distortion) ``(2,)``, ``|e| < 1``.
+        size: scale length $r$ (> 0), same units as ``pixel_scale``.
+        flux: total flux $S$ (any real; a model may fit negative flux).
+        shape: ``(ny, nx)``.
+        center: centroid ``(x, y)`` in pixel-edge coordinates (units of ``pixel_scale``);
+            default :func:`stamp_center`.
+        psf_sigma: width of a Gaussian PSF (> 0), or ``None``.
+        pixel_scale: pixel size (> 0).
+        quad_order: Gauss–Legendre nodes per pixel (static). Default: chosen from the
+            profile's width by :func:`quad_order_for` when the arguments are concrete, else
+            :data:`DEFAULT_QUAD_ORDER`.
+
+    Returns:
+        ``(ny, nx)`` array of pixel fluxes.
+
+    Raises:
+        ShapesValueError: for |e| >= 1, size <= 0, psf_sigma <= 0, pixel_scale <= 0,
+            non-finite values or a bad ``shape`` (only for concrete arguments; under ``jit``
+            an invalid galaxy gives NaN pixels, which the fitter flags).
+    """
+    ny, nx = _check_shape(shape)
+    if not (isinstance(pixel_scale, (int, float)) and pixel_scale > 0):
+        check_positive("pixel_scale", pixel_scale)
+    if is_concrete(e, size, flux, center, psf_sigma):
+        check_ellipticity("e", e)
+        check_positive("size", size)
+        check_finite("flux", flux)
+        check_positive("psf_sigma", psf_sigma, allow_none=True)
+        if center is not None:
+            check_finite("center", center)
+            if np.shape(center) != (2,):
+                raise ShapesShapeError(f"center must be (x, y), shape (2,), got {np.shape(center)}")
+        if np.shape(e) != (2,):
+            raise ShapesShapeError(f"e must have shape (2,) for one galaxy (vmap for many), got {np.shape(e)}")
+        if quad_order is None:
+            quad_order = quad_order_for(e, size, psf_sigma=psf_sigma, pixel_scale=pixel_scale)
+    if quad_order is None:
+        quad_order = DEFAULT_QUAD_ORDER
+    quad_order = int(quad_order)
+    if quad_order < 1:
+        raise ShapesValueError(f"quad_order must be >= 1, got {quad_order}")
+
+    e = jnp.asarray(e)
+    dtype = jnp.result_type(e, jnp.asarray(size), float)
+    cov = covariance(e, size, psf_sigma).astype(dtype) / pixel_scale**2
+    if center is None:
+        c_pix = jnp.array([0.5 * nx, 0.5 * ny], dtype=dtype)
+    else:
+        c_pix = jnp.asarray(center, dtype=dtype) / pixel_scale
+    n = max(ny, nx)
+    img = _render_square(cov, c_pix, n, quad_order)[:ny, :nx]
+    return flux * img
+
+
+def _check_shape(shape: Sequence[int]) -> tuple[int, int]:
+    try:
+        ny, nx = (int(v) for v in shape)
+    except (TypeError, ValueError):
+        raise ShapesShapeError(f"shape must be (ny, nx), got {shape!r}") from None
+    if ny < 1 or nx < 1:
+        raise ShapesShapeError(f"shape must have ny, nx >= 1, got {shape!r}")
+    return ny, nx
+
+
+# --------------------------------------------------------------------------------------
+# Continuum limit
+# --------------------------------------------------------------------------------------
+
+
+class ContinuumNodes(NamedTuple):
+    """Gauss–Hermite nodes and weights for integrals over the plane (see :func:`continuum_nodes`)."""
+
+    x: jax.Array  # (k,) node x positions
+    y: jax.Array  # (k,) node y positions
+    log_weight: jax.Array  # (k,) log W_k with ∫ f d²x ≈ Σ_k W_k f(x_k)
+
+
+def continuum_nodes(
+    e: jax.Array,
+    size: jax.Array,
+    *,
+    center: jax.Array = (0.0, 0.0),
+    psf_sigma: jax.Array | None = None,
+    order: int = 16,
+) -> ContinuumNodes:
+    r"""Tensor Gauss–Hermite rule exact for $\int p(\mathbf{x})\,e^{-(\mathbf{x}-\mathbf{x}_c)^\top C^{-1}(\mathbf{x}-\mathbf{x}_c)}\,d^2x$.
+
+    Products of two derivatives of the profile (at the same parameters) are polynomials times
+    $\exp(-\mathbf{x}^\top C^{-1}\mathbf{x}) = \exp(-\tfrac12 \mathbf{x}^\top (C/2)^{-1}\mathbf{x})$, so
+    with $\mathbf{x} = \mathbf{x}_c + L\mathbf{z}$, $LL^\top = C/2$, and probabilists' Hermite nodes
+    $\mathbf{z}_k$ (weights $\omega_k$, $\sum\omega_k = 1$) the weights are
+    $W_k = \omega_k / \mathcal{N}(\mathbf{x}_k; \mathbf{x}_c, C/2)$. With ``order`` nodes per axis
+    the rule is exact for polynomials of degree $\le 2\,\mathrm{order} - 1$ per axis; 4th
+    derivatives need degree 16, so ``order >= 9``.
+
+    The nodes are built from ``stop_gradient`` of the arguments: they are a fixed grid, and
+    derivatives of quantities evaluated on them are derivatives of the profile alone.
+    """
+    e, size = jax.lax.stop_gradient((jnp.asarray(e), jnp.asarray(size)))
+    center = jax.lax.stop_gradient(jnp.asarray(center, dtype=e.dtype))
+    c = covariance(e, size, None if psf_sigma is None else jax.lax.stop_gradient(psf_sigma))
+    half = 0.5 * c
+    chol = jnp.linalg.cholesky(half)
+    z, w = np.polynomial.hermite_e.hermegauss(order)
+    w = w / w.sum()
+    zz1, zz2 = np.meshgrid(z, z, indexing="ij")
+    z2 = jnp.asarray(np.stack([zz1.ravel(), zz2.ravel()]), dtype=e.dtype)  # (2, k)
+    log_omega = jnp.asarray(np.log(np.outer(w, w).ravel()), dtype=e.dtype)
+    pts = center[:, None] + chol @ z2
+    det_half = half[0, 0] * half[1, 1] - half[0, 1] ** 2
+    log_n = -0.5 * jnp.sum(z2**2, axis=0) - jnp.log(2.0 * jnp.pi) - 0.5 * jnp.log(det_half)
+    return ContinuumNodes(x=pts[0], y=pts[1], log_weight=log_omega - log_n)
+
+
+def gaussian_continuum(
+    e: jax.Array,
+    size: jax.Array,
+    flux: jax.Array,
+    *,
+    center: jax.Array = (0.0, 0.0),
+    psf_sigma: jax.Array | None = None,
+    pixel_scale: float = 1.0,
+    order: int = 16,
+    nodes: ContinuumNodes | None = None,
+) -> jax.Array:
+    r"""The galaxy in the continuum (zero pixel size) limit, as a vector of pseudo-pixels.
+
+    Returns $\mu_k = a\,\sqrt{W_k}\,I(\mathbf{x}_k)$ ($a$ = ``pixel_scale``) on the nodes of
+    :func:`continuum_nodes`, so that for any two parameter derivatives
+
+    $$\sum_k \partial^{\alpha}\mu_k\,\partial^{\beta}\mu_k = a^2 \int \partial^{\alpha} I\,\partial^{\beta} I\; d^2x
+    = \lim_{\text{pixel}\to 0}\ \sum_{\text{pixels}} \partial^{\alpha} P_i\,\partial^{\beta} P_i \times \frac{a^2}{(\text{pixel area})},$$
+
+    i.e. every Gaussian-noise bias term and the S/N computed from ``mu`` are their continuum
+    limits at fixed S/N. Treat ``mu`` as an image with the same per-pixel noise ``sigma_n``.
+    The nodes default to those at ``stop_gradient`` of the arguments (exact derivatives there).
+    """
+    if nodes is None:
+        nodes = continuum_nodes(e, size, center=center, psf_sigma=psf_sigma, order=order)
+    i = surface_brightness(nodes.x, nodes.y, e, size, flux, center=center, psf_sigma=psf_sigma)
+    return pixel_scale * jnp.exp(0.5 * nodes.log_weight) * i

@@ -1,0 +1,23 @@
+"""Every example runs (at its tiny default size) and produces sensible output."""
+
+import importlib.util
+import pathlib
+
+import numpy as np
+
+EXAMPLES = pathlib.Path(__file__).resolve().parents[1] / "examples"
+
+
+def _load(name):
+    spec = importlib.util.spec_from_file_location(name, EXAMPLES / f"{name}.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def test_quickstart_runs():
+    out = _load("quickstart").main()
+    assert out["clean"].shape == (10, 10) and out["image"].shape == (10, 10)
+    assert np.isfinite(out["log_density_true"])
+    # At S/N 20 the truth is far more probable than a round galaxy.
+    assert out["log_density_true"] > out["log_density_round"]
