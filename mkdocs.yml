@@ -49,6 +49,7 @@ nav:
       - api/render.md
       - api/distributions.md
       - api/models.md
+      - api/fit.md
       - api/sims.md
       - api/shear.md
       - api/errors.md

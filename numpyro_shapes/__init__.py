@@ -7,9 +7,10 @@ Importing the package changes no global JAX setting. Derivative-based results ne
 call ``jax.config.update("jax_enable_x64", True)`` first.
 """
 
-from . import distributions, errors, models, render, shear, sims
+from . import distributions, errors, fit, models, render, shear, sims
 from .distributions import EllipticityPrior, EllipticityPrior1D, UniformDisk, unit_disk
 from .errors import ShapesError, ShapesPrecisionError, ShapesShapeError, ShapesValueError
+from .fit import FitStatus, MapFit, fit_map
 from .models import galaxy_model
 
 __version__ = "0.1.0"
@@ -17,6 +18,7 @@ __version__ = "0.1.0"
 __all__ = [
     "distributions",
     "errors",
+    "fit",
     "models",
     "render",
     "shear",
@@ -26,6 +28,9 @@ __all__ = [
     "UniformDisk",
     "unit_disk",
     "galaxy_model",
+    "fit_map",
+    "FitStatus",
+    "MapFit",
     "ShapesError",
     "ShapesValueError",
     "ShapesShapeError",

@@ -28,8 +28,8 @@ $$
 
 which are evaluated by their Taylor series for small arguments (where the closed forms
 cancel catastrophically) and by the closed forms / upward recursion otherwise, so the
-results are accurate to a few ulp for every $\sigma_e > 0$ and differentiable in
-$\sigma_e$. Samplers are exact rejection schemes built from exact (inverse-CDF or
+results are accurate to about $10^{-14}$ (relative, float64) for every $\sigma_e > 0$ and
+differentiable in $\sigma_e$. Samplers are exact rejection schemes built from exact (inverse-CDF or
 Box–Muller) proposals; nothing is approximated beyond floating-point rounding.
 
 **Out-of-support policy.** ``log_prob`` returns $-\infty$ (never NaN) for $|e| \ge 1$
@@ -58,9 +58,9 @@ from jax.scipy.special import erf
 from numpyro.distributions import constraints
 from numpyro.distributions.distribution import Distribution
 from numpyro.distributions.transforms import ParameterFreeTransform, Transform, biject_to
-from numpyro.distributions.util import promote_shapes, validate_sample
+from numpyro.distributions.util import validate_sample
 
-from .errors import check_positive
+from .errors import ShapesShapeError, check_positive
 
 __all__ = [
     "unit_disk",
@@ -82,14 +82,24 @@ _SERIES_BELOW = 2.0
 _N_SERIES = 30
 
 
-def _horner_alternating(z: Array, coeffs: list[float]) -> Array:
-    r"""$\sum_k c_k (-z)^k$ by Horner's rule (gradient-safe at $z = 0$)."""
-    acc = jnp.full_like(z, coeffs[-1])
-    for c in reversed(coeffs[:-1]):
-        acc = acc * (-z) + c
-    return acc
+def _series_coeffs(denominator: Any, n_max: int) -> np.ndarray:
+    """Matrix ``C[k, n] = 1 / (k! * denominator(k, n))`` of Taylor coefficients."""
+    return np.array(
+        [[1.0 / (math.factorial(k) * denominator(k, n)) for n in range(n_max + 1)] for k in range(_N_SERIES)]
+    )
 
 
+def _alternating_series(z: Array, coeffs: np.ndarray) -> Array:
+    r"""$\sum_k C_{kn} (-z)^k$ for every column $n$; returns shape ``z.shape + (n_max+1,)``.
+
+    The powers come from a cumulative product, so values and gradients are finite at $z = 0$.
+    """
+    factors = jnp.broadcast_to(-z[..., None], z.shape + (coeffs.shape[0] - 1,))
+    powers = jnp.concatenate([jnp.ones(z.shape + (1,), z.dtype), jnp.cumprod(factors, axis=-1)], axis=-1)
+    return powers @ jnp.asarray(coeffs, z.dtype)
+
+
+@partial(jax.jit, static_argnames=("n_max",))
 def _exp_moments(x: Array, n_max: int) -> list[Array]:
     r"""$m_n(x) = \int_0^1 s^n e^{-x s} ds$ for $n = 0..n_\max$, for $x \ge 0$.
 
@@ -97,7 +107,7 @@ def _exp_moments(x: Array, n_max: int) -> list[Array]:
     $m_0 = (1 - e^{-x})/x$ (via ``expm1``) and $m_{n+1} = ((n+1) m_n - e^{-x}) / x$,
     which loses at most about one digit at $x = 2$ and none as $x$ grows.
     """
-    x = jnp.asarray(x)
+    x = jnp.asarray(x, _float_dtype(x))
     small = x < _SERIES_BELOW
     xs = jnp.where(small, x, 0.0)  # double-where: each branch only sees safe inputs
     xc = jnp.where(small, _SERIES_BELOW, x)
@@ -105,13 +115,11 @@ def _exp_moments(x: Array, n_max: int) -> list[Array]:
     closed = [-jnp.expm1(-xc) / xc]
     for n in range(n_max):
         closed.append(((n + 1) * closed[-1] - ex) / xc)
-    out = []
-    for n in range(n_max + 1):
-        coeffs = [1.0 / (math.factorial(k) * (k + n + 1)) for k in range(_N_SERIES)]
-        out.append(jnp.where(small, _horner_alternating(xs, coeffs), closed[n]))
-    return out
+    series = _alternating_series(xs, _series_coeffs(lambda k, n: k + n + 1, n_max))
+    return [jnp.where(small, series[..., n], closed[n]) for n in range(n_max + 1)]
 
 
+@partial(jax.jit, static_argnames=("n_max",))
 def _gauss_moments(b: Array, n_max: int) -> list[Array]:
     r"""$h_n(b) = \int_0^1 s^{2n} e^{-b s^2} ds$ for $n = 0..n_\max$, for $b \ge 0$.
 
@@ -119,7 +127,7 @@ def _gauss_moments(b: Array, n_max: int) -> list[Array]:
     $h_0 = \tfrac{\sqrt\pi}{2}\,\mathrm{erf}(\sqrt b)/\sqrt b$ and, integrating by parts,
     $h_{n+1} = ((2n+1) h_n - e^{-b}) / (2b)$.
     """
-    b = jnp.asarray(b)
+    b = jnp.asarray(b, _float_dtype(b))
     small = b < _SERIES_BELOW
     bs = jnp.where(small, b, 0.0)
     bc = jnp.where(small, _SERIES_BELOW, b)
@@ -128,11 +136,8 @@ def _gauss_moments(b: Array, n_max: int) -> list[Array]:
     closed = [0.5 * math.sqrt(math.pi) * erf(rb) / rb]
     for n in range(n_max):
         closed.append(((2 * n + 1) * closed[-1] - eb) / (2.0 * bc))
-    out = []
-    for n in range(n_max + 1):
-        coeffs = [1.0 / (math.factorial(k) * (2 * k + 2 * n + 1)) for k in range(_N_SERIES)]
-        out.append(jnp.where(small, _horner_alternating(bs, coeffs), closed[n]))
-    return out
+    series = _alternating_series(bs, _series_coeffs(lambda k, n: 2 * k + 2 * n + 1, n_max))
+    return [jnp.where(small, series[..., n], closed[n]) for n in range(n_max + 1)]
 
 
 def _float_dtype(x: Any) -> Any:
@@ -216,6 +221,9 @@ class RadialTanhTransform(ParameterFreeTransform):
     For $r \gtrsim 19$ (float64) $\tanh r$ rounds to 1 and the image lands on the
     boundary; the inverse clips $|e|$ to $1 - \epsilon$ (as NumPyro's ``L1BallTransform``
     does), and the log-determinant, computed from $x$, stays exact.
+
+    Parameter-free (NumPyro's ``ParameterFreeTransform``): it flattens to an empty pytree,
+    so it passes through ``jit``, and all instances compare equal.
     """
 
     domain = constraints.real_vector
@@ -251,7 +259,7 @@ class RadialTanhTransform(ParameterFreeTransform):
 
     def forward_shape(self, shape: tuple[int, ...]) -> tuple[int, ...]:
         if len(shape) < 1:
-            raise ValueError("RadialTanhTransform needs at least one (event) dimension")
+            raise ShapesShapeError(f"RadialTanhTransform needs a trailing event axis (e.g. shape (2,)), got shape {shape}")
         return shape
 
     def inverse_shape(self, shape: tuple[int, ...]) -> tuple[int, ...]:
@@ -261,6 +269,28 @@ class RadialTanhTransform(ParameterFreeTransform):
 @biject_to.register(type(unit_disk))
 def _transform_to_unit_disk(constraint: _UnitDisk) -> Transform:
     return RadialTanhTransform()
+
+
+@jax.jit
+def _log_prob_2d(value: Array, sigma_e: Array) -> Array:
+    t = 0.5 / sigma_e**2
+    m0, m1 = _exp_moments(t, 1)
+    u = jnp.sum(value**2, axis=-1)
+    inside = u < 1.0
+    us = jnp.where(inside, u, 0.0)
+    lp = jnp.log1p(-us) - us * t - (math.log(math.pi) + jnp.log(m0 - m1))
+    return jnp.where(inside, lp, -jnp.inf)
+
+
+@jax.jit
+def _log_prob_1d(value: Array, sigma_e: Array) -> Array:
+    b = 0.5 / sigma_e**2
+    h0, h1 = _gauss_moments(b, 1)
+    x2 = value**2
+    inside = x2 < 1.0
+    xs2 = jnp.where(inside, x2, 0.0)
+    lp = jnp.log1p(-xs2) - xs2 * b - (math.log(2.0) + jnp.log(h0 - h1))
+    return jnp.where(inside, lp, -jnp.inf)
 
 
 # --------------------------------------------------------------------------------------
@@ -277,8 +307,8 @@ def _on_disk(u: Array, sample: Array) -> Array:
 
 @partial(jax.jit, static_argnames=("shape", "dtype"))
 def _sample_uniform_disk(key: Array, shape: tuple[int, ...], dtype: Any) -> Array:
-    ku, kt = random.split(key)
-    return _on_disk(random.uniform(ku, shape, dtype), random.uniform(kt, shape, dtype))
+    w = random.uniform(key, (2,) + shape, dtype)
+    return _on_disk(w[0], w[1])
 
 
 @partial(jax.jit, static_argnames=("shape",))
@@ -289,10 +319,9 @@ def _sample_ellipticity(key: Array, sigma_e: Array, shape: tuple[int, ...]) -> A
     em1 = jnp.expm1(-t)
 
     def propose(k):
-        kw, ka = random.split(k)
-        w = random.uniform(kw, shape, dtype)
-        u = -jnp.log1p(w * em1) / t  # exact inverse CDF of e^{-tu} on [0, 1]
-        return u, random.uniform(ka, shape, dtype) < 1.0 - u
+        w = random.uniform(k, (2,) + shape, dtype)
+        u = -jnp.log1p(w[0] * em1) / t  # exact inverse CDF of e^{-tu} on [0, 1]
+        return u, w[1] < 1.0 - u
 
     k_u, k_theta = random.split(key)
     u = _rejection_loop(k_u, shape, dtype, propose)
@@ -308,15 +337,14 @@ def _sample_ellipticity_1d(key: Array, sigma_e: Array, shape: tuple[int, ...]) -
     use_normal = sigma < 1.0
 
     def propose(k):
-        k1, k2, k3, k4 = random.split(k, 4)
-        u1 = 1.0 - random.uniform(k1, shape, dtype)  # (0, 1]
-        z = jnp.sqrt(-2.0 * jnp.log(u1)) * jnp.cos(2.0 * math.pi * random.uniform(k2, shape, dtype))
-        x_uni = 2.0 * random.uniform(k3, shape, dtype) - 1.0
-        x = jnp.where(use_normal, sigma * z, x_uni)
+        w = random.uniform(k, (3,) + shape, dtype)
+        # Box–Muller normal from (w0, w1), 1 - w0 in (0, 1]; or a uniform on (-1, 1) from w0
+        z = jnp.sqrt(-2.0 * jnp.log1p(-w[0])) * jnp.cos(2.0 * math.pi * w[1])
+        x = jnp.where(use_normal, sigma * z, 2.0 * w[0] - 1.0)
         inside = jnp.abs(x) < 1.0
         xs = jnp.where(inside, x, 0.0)
         ratio = jnp.where(use_normal, 1.0 - xs**2, (1.0 - xs**2) * jnp.exp(-b * xs**2))
-        return xs, inside & (random.uniform(k4, shape, dtype) < ratio)
+        return xs, inside & (w[2] < ratio)
 
     return _rejection_loop(key, shape, dtype, propose)
 
@@ -454,11 +482,7 @@ class EllipticityPrior(Distribution):
     def log_prob(self, value: Array) -> Array:
         r"""$\log p(e) = \operatorname{log1p}(-|e|^2) - |e|^2/(2\sigma_e^2) - \log Z$;
         $-\infty$ for $|e| \ge 1$."""
-        u = jnp.sum(jnp.asarray(value) ** 2, axis=-1)
-        inside = u < 1.0
-        us = jnp.where(inside, u, 0.0)
-        lp = jnp.log1p(-us) - us * self._t - self.log_normalizer
-        return jnp.where(inside, lp, -jnp.inf)
+        return _log_prob_2d(jnp.asarray(value), self.sigma_e)
 
     @property
     def mean(self) -> Array:
@@ -563,11 +587,7 @@ class EllipticityPrior1D(Distribution):
     def log_prob(self, value: Array) -> Array:
         r"""$\log p = \operatorname{log1p}(-e_1^2) - e_1^2/(2\sigma_e^2) - \log Z$;
         $-\infty$ for $|e_1| \ge 1$."""
-        x2 = jnp.asarray(value) ** 2
-        inside = x2 < 1.0
-        xs2 = jnp.where(inside, x2, 0.0)
-        lp = jnp.log1p(-xs2) - xs2 * self._b - self.log_normalizer
-        return jnp.where(inside, lp, -jnp.inf)
+        return _log_prob_1d(jnp.asarray(value), self.sigma_e)
 
     @property
     def mean(self) -> Array:

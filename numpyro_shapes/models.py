@@ -268,6 +268,6 @@ def _default_quad_order(size, psf_sigma, pixel_scale) -> int:
     """Nodes enough for every |e| <= 0.95 at a fixed, concrete size; else the default."""
     if isinstance(size, Distribution) or not is_concrete(size, psf_sigma):
         return DEFAULT_QUAD_ORDER
-    worst = np.array([[0.95, 0.0], [0.95 / np.sqrt(2.0), 0.95 / np.sqrt(2.0)]])
-    sizes = np.broadcast_to(np.min(np.asarray(size, float)), (2,))
+    worst = np.array([[0.95, 0.0], [0.0, 0.95], [0.95 / np.sqrt(2.0), 0.95 / np.sqrt(2.0)]])
+    sizes = np.broadcast_to(np.min(np.asarray(size, float)), (3,))
     return max(DEFAULT_QUAD_ORDER, quad_order_for(worst, sizes, psf_sigma=psf_sigma, pixel_scale=pixel_scale))

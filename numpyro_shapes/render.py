@@ -286,7 +286,13 @@ def gaussian_image(
         c_pix = jnp.asarray(center, dtype=dtype) / pixel_scale
     n = max(ny, nx)
     img = _render_square(cov, c_pix, n, quad_order)[:ny, :nx]
-    return flux * img
+    # Under jit nothing above raises: an invalid galaxy must still give NaN pixels (size <= 0
+    # or psf_sigma <= 0 would otherwise render as |size|, |psf_sigma|, and |e| = 1 as a finite
+    # degenerate line).
+    valid = (jnp.sum(e**2) < 1.0) & (jnp.asarray(size) > 0)
+    if psf_sigma is not None:
+        valid = valid & (jnp.asarray(psf_sigma) > 0)
+    return jnp.where(valid, flux * img, jnp.nan)
 
 
 def _check_shape(shape: Sequence[int]) -> tuple[int, int]:

@@ -185,7 +185,9 @@ def noisy_stamps(
         snr: S/N $\nu$ (sets $\sigma_n$ by :func:`noise_sigma_for_snr`).
         noise_sigma: pixel noise, instead of ``snr``.
         setup: the setup (default :data:`PAPER`).
-        size, flux, centroid: true values, as in :func:`noiseless_stamps`.
+        size: true sizes, as in :func:`noiseless_stamps`.
+        flux: true fluxes, as in :func:`noiseless_stamps`.
+        centroid: true centroid offsets, as in :func:`noiseless_stamps`.
 
     Returns:
         :class:`Stamps` with ``image`` of shape ``(n, ny, nx)``.

@@ -21,3 +21,13 @@ def test_quickstart_runs():
     assert np.isfinite(out["log_density_true"])
     # At S/N 20 the truth is far more probable than a round galaxy.
     assert out["log_density_true"] > out["log_density_round"]
+
+
+def test_fit_catalogue_runs():
+    out = _load("fit_catalogue").main(n=4, snr=30.0)
+    for key in ("mle", "map"):
+        res = out[key]
+        assert res.flat.shape == (4, 2)
+        assert np.all(np.asarray(res.converged))
+        # at S/N 30 every fit lies within 0.3 of the truth (posterior sd ~ 0.05)
+        assert np.all(np.abs(np.asarray(res.params["e"]) - np.asarray(out["truth"])) < 0.3)

@@ -1,0 +1,554 @@
+r"""MAP and MLE shapes with NumPyro's optimisers, for one stamp or a million.
+
+The estimate is the mode of the posterior density **in the model's own parameters**
+$\theta = (e_1, e_2, r, S_T, \ldots)$:
+
+$$
+\hat\theta = \arg\max_\theta \left[\log p(\hat I \mid \theta) + \log p(\theta)\right],
+$$
+
+which is the MLE when the prior is flat (``prior=None`` in
+:func:`~numpyro_shapes.models.galaxy_model`). NumPyro's ``potential_energy`` lives in the
+unconstrained space $x$ with $\theta = T(x)$ and adds $\log|\det \partial T/\partial x|$: its
+minimum is a *different* point (the mode ``AutoLaplaceApproximation`` finds). Here the objective
+is $f(x) = -\log p(\hat I, T(x))$ **without** the Jacobian, whose minimiser is
+$T^{-1}(\hat\theta)$ exactly: $T$ only keeps the search inside the support (e.g. the unit disk).
+
+Per galaxy, from several starts (a moments estimate of $e$, the round galaxy, and a ring of
+ellipticities), BFGS (``numpyro.optim.Minimize``) runs to convergence; the best start is then
+polished by Newton steps on the exact Hessian with a backtracking line search. Convergence is
+checked here (``Minimize`` discards the optimiser's own flag) with the Newton decrement in the
+model's parameters,
+
+$$
+\lambda^2 = \nabla\log p^\top\,[-\nabla^2 \log p]^{-1}\,\nabla\log p ,
+$$
+
+the squared distance to the mode in units of the posterior width (Laplace approximation).
+Every galaxy gets a :class:`FitStatus`; a failing galaxy never stops the batch.
+"""
+
+from __future__ import annotations
+
+import enum
+from dataclasses import dataclass, field
+from functools import partial
+from typing import Any, Callable, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import numpyro
+from jax.flatten_util import ravel_pytree
+from numpyro import handlers
+from numpyro.distributions import biject_to
+from numpyro.infer.initialization import init_to_median
+from numpyro.infer.util import log_density
+from numpyro.optim import Minimize
+
+from .errors import ShapesShapeError, ShapesValueError, check_image, check_positive, require_x64
+
+__all__ = [
+    "FitStatus",
+    "FitSpec",
+    "MapFit",
+    "fit_map",
+    "moments_ellipticity",
+    "image_moments",
+    "Moments",
+    "ELLIPTICITY_SITES",
+]
+
+#: Latent site names treated as ellipticity (get extra starts and the boundary check).
+ELLIPTICITY_SITES = ("e", "e1", "e2")
+
+
+class FitStatus(enum.IntEnum):
+    """Per-galaxy outcome of :func:`fit_map` (stored as ``int`` codes in :attr:`MapFit.status`)."""
+
+    #: Newton decrement below tolerance at a strict local maximum.
+    CONVERGED = 0
+    #: Iteration limit reached before the decrement fell below tolerance.
+    MAX_ITERATIONS = 1
+    #: NaN/inf in the parameters, log density, gradient or Hessian (e.g. a NaN pixel).
+    NON_FINITE = 2
+    #: The ellipticity ran to the edge of its support, |e| -> 1 (no interior mode).
+    ON_BOUNDARY = 3
+    #: Stationary point whose Hessian is not negative definite (saddle or flat direction).
+    NOT_A_MAXIMUM = 4
+
+
+@jax.tree_util.register_static
+@dataclass(frozen=True, eq=False)
+class FitSpec:
+    """What was fitted: the model, its fixed keyword arguments and the parameter layout.
+
+    Static (no array leaves): it travels through ``jit``/``vmap`` untouched, and lets the
+    bias engine re-evaluate the same model at the mode.
+    """
+
+    model: Callable
+    model_kwargs: dict = field(default_factory=dict)
+    names: tuple[str, ...] = ()
+    shapes: tuple[tuple[int, ...], ...] = ()
+
+    @property
+    def flat_names(self) -> tuple[str, ...]:
+        """Names of the flattened parameter vector, e.g. ``("e[0]", "e[1]", "size")``."""
+        out = []
+        for n, s in zip(self.names, self.shapes):
+            k = int(np.prod(s)) if s else 1
+            out += [n] if not s else [f"{n}[{i}]" for i in range(k)]
+        return tuple(out)
+
+
+class MapFit(NamedTuple):
+    """Per-galaxy MAP/MLE results (leading axis: galaxies). A pytree: jit, vmap, save.
+
+    Attributes:
+        params: the mode in the model's own parameters, ``{site: (n, *site_shape)}``.
+        flat: ``(n, k)`` the same, flattened in :attr:`FitSpec.flat_names` order.
+        log_density: ``(n,)`` log joint density at the mode (log likelihood + log prior).
+        grad_norm: ``(n,)`` Euclidean norm of ``∇_θ log p`` at the mode.
+        decrement: ``(n,)`` Newton decrement ``λ² = g^T H^{-1} g`` at the mode.
+        hessian: ``(n, k, k)`` ``-∇²_θ log p`` at the mode (the observed information; its
+            inverse is the Laplace covariance).
+        n_iter: ``(n,)`` Newton polishing iterations used after BFGS.
+        best_start: ``(n,)`` index of the start that won.
+        status: ``(n,)`` :class:`FitStatus` codes.
+        noise_sigma: the pixel noise each galaxy was fitted with (broadcast to ``(n, ...)``).
+        spec: the static :class:`FitSpec`.
+    """
+
+    params: dict
+    flat: jax.Array
+    log_density: jax.Array
+    grad_norm: jax.Array
+    decrement: jax.Array
+    hessian: jax.Array
+    n_iter: jax.Array
+    best_start: jax.Array
+    status: jax.Array
+    noise_sigma: jax.Array
+    spec: FitSpec
+
+    @property
+    def converged(self) -> jax.Array:
+        """``(n,)`` boolean: status is CONVERGED."""
+        return self.status == FitStatus.CONVERGED
+
+    def ellipticity(self) -> jax.Array:
+        """``(n, 2)`` fitted ellipticity of a galaxy model (fixed component filled in for 1-D fits)."""
+        p = self.params
+        if "e" in p:
+            return p["e"]
+        fixed = jnp.asarray(self.spec.model_kwargs.get("e_fixed", (0.0, 0.0)), dtype=float)
+        if "e1" in p:
+            return jnp.stack([p["e1"], jnp.broadcast_to(fixed[1], p["e1"].shape)], -1)
+        if "e2" in p:
+            return jnp.stack([jnp.broadcast_to(fixed[0], p["e2"].shape), p["e2"]], -1)
+        raise ShapesValueError(f"this fit has no ellipticity site (sites: {self.spec.names})")
+
+    def status_names(self) -> list[str]:
+        """Readable status per galaxy (``"CONVERGED"``, ``"ON_BOUNDARY"``, ...)."""
+        return [FitStatus(int(s)).name for s in np.asarray(self.status)]
+
+    def status_counts(self) -> dict[str, int]:
+        """How many galaxies ended in each status."""
+        s = np.asarray(self.status)
+        return {st.name: int(np.sum(s == st.value)) for st in FitStatus}
+
+    def to_dataset(self):
+        """An ``xarray.Dataset`` with dimensions ``galaxy`` and ``param`` (ArviZ-friendly)."""
+        import xarray as xr
+
+        names = list(self.spec.flat_names)
+        n = int(self.flat.shape[0])
+        data = {
+            "estimate": (("galaxy", "param"), np.asarray(self.flat)),
+            "log_density": (("galaxy",), np.asarray(self.log_density)),
+            "grad_norm": (("galaxy",), np.asarray(self.grad_norm)),
+            "decrement": (("galaxy",), np.asarray(self.decrement)),
+            "hessian": (("galaxy", "param", "param_b"), np.asarray(self.hessian)),
+            "n_iter": (("galaxy",), np.asarray(self.n_iter)),
+            "best_start": (("galaxy",), np.asarray(self.best_start)),
+            "status": (("galaxy",), np.asarray(self.status)),
+        }
+        coords = {"galaxy": np.arange(n), "param": names, "param_b": names}
+        ds = xr.Dataset(data, coords=coords)
+        ds["status"].attrs["flag_values"] = [s.value for s in FitStatus]
+        ds["status"].attrs["flag_meanings"] = " ".join(s.name for s in FitStatus)
+        return ds
+
+
+class Moments(NamedTuple):
+    """Unweighted-moment estimates used as starting points (see :func:`image_moments`)."""
+
+    e: jax.Array  # (2,) ellipticity, |e| <= max_abs
+    size: jax.Array  # r with r^2 = Q_xx + Q_yy
+    flux: jax.Array  # sum of pixels
+    centroid: jax.Array  # (dx, dy) offset from the stamp centre
+
+
+def image_moments(image: jax.Array, *, pixel_scale: float = 1.0, max_abs: float = 0.9) -> Moments:
+    r"""Cheap starting values from unweighted moments of the positive part $I^+$ of a stamp.
+
+    $\bar{\mathbf x} = \sum_p I^+_p \mathbf x_p / \sum_p I^+_p$,
+    $Q_{ij} = \sum_p I^+_p (x_i - \bar x_i)(x_j - \bar x_j) / \sum_p I^+_p - \delta_{ij}/12$
+    (the $1/12$ removes the pixel window), $e = (Q_{xx} - Q_{yy}, 2Q_{xy})/(Q_{xx} + Q_{yy})$
+    clipped to ``|e| <= max_abs``, $r^2 = Q_{xx} + Q_{yy}$ (since $\mathrm{tr}\,Q = r^2$), flux
+    $= \sum_p I_p$. Pure ``jnp``; finite for any finite stamp.
+    """
+    ny, nx = image.shape[-2:]
+    y, x = jnp.meshgrid(jnp.arange(ny) + 0.5, jnp.arange(nx) + 0.5, indexing="ij")
+    w = jnp.maximum(image, 0.0)
+    tot = jnp.maximum(jnp.sum(w), 1e-300)
+    mx, my = jnp.sum(w * x) / tot, jnp.sum(w * y) / tot
+    qxx = jnp.maximum(jnp.sum(w * (x - mx) ** 2) / tot - 1.0 / 12.0, 1e-3)
+    qyy = jnp.maximum(jnp.sum(w * (y - my) ** 2) / tot - 1.0 / 12.0, 1e-3)
+    qxy = jnp.sum(w * (x - mx) * (y - my)) / tot
+    e = jnp.stack([qxx - qyy, 2.0 * qxy]) / (qxx + qyy)
+    mod = jnp.linalg.norm(e)
+    e = jnp.where(mod > max_abs, e * max_abs / jnp.maximum(mod, 1e-300), e)
+    size = jnp.sqrt(qxx + qyy) * pixel_scale
+    centroid = (jnp.stack([mx - 0.5 * nx, my - 0.5 * ny])) * pixel_scale
+    return Moments(e, size, jnp.sum(image), centroid)
+
+
+def moments_ellipticity(image: jax.Array, *, max_abs: float = 0.9) -> jax.Array:
+    r"""Cheap start: $e$ from unweighted second moments of the positive part of the stamp.
+
+    $Q_{ij} = \sum_p I^+_p (x_i - \bar x_i)(x_j - \bar x_j) / \sum_p I^+_p - \delta_{ij}/12$
+    (the $1/12$ removes the pixel window's variance), then
+    $e = (Q_{xx} - Q_{yy},\, 2Q_{xy}) / (Q_{xx} + Q_{yy})$, clipped to ``|e| <= max_abs``.
+    Pure ``jnp``; NaN-free for any finite stamp.
+    """
+    ny, nx = image.shape[-2:]
+    y, x = jnp.meshgrid(jnp.arange(ny) + 0.5, jnp.arange(nx) + 0.5, indexing="ij")
+    w = jnp.maximum(image, 0.0)
+    tot = jnp.maximum(jnp.sum(w), 1e-300)
+    mx, my = jnp.sum(w * x) / tot, jnp.sum(w * y) / tot
+    qxx = jnp.maximum(jnp.sum(w * (x - mx) ** 2) / tot - 1.0 / 12.0, 1e-3)
+    qyy = jnp.maximum(jnp.sum(w * (y - my) ** 2) / tot - 1.0 / 12.0, 1e-3)
+    qxy = jnp.sum(w * (x - mx) * (y - my)) / tot
+    e = jnp.stack([qxx - qyy, 2.0 * qxy]) / (qxx + qyy)
+    mod = jnp.linalg.norm(e)
+    return jnp.where(mod > max_abs, e * max_abs / jnp.maximum(mod, 1e-300), e)
+
+
+# --------------------------------------------------------------------------------------
+# one galaxy
+# --------------------------------------------------------------------------------------
+
+
+def _latent_sites(model, kwargs, image, noise_sigma, key):
+    """Trace once: latent sample sites, their supports and initial (median) values."""
+    init_model = handlers.substitute(handlers.seed(model, key), substitute_fn=init_to_median(num_samples=15))
+    tr = handlers.trace(init_model).get_trace(image=image, noise_sigma=noise_sigma, **kwargs)
+    sites = {
+        name: s
+        for name, s in tr.items()
+        if s["type"] == "sample" and not s["is_observed"] and not s.get("infer", {}).get("is_auxiliary", False)
+    }
+    if "image" in sites:
+        sites.pop("image")
+    return sites
+
+
+def _candidates(sites, image, radii, n_angles: int, pixel_scale: float = 1.0):
+    """Candidate initial values: median init, and for an ellipticity site the moments
+    estimate, the round galaxy and a polar grid (radii x angles; 1-D: ±radii)."""
+    base = {k: v["value"] for k, v in sites.items()}
+    # Nuisance sites of the galaxy model start from the stamp's moments when they are
+    # inside the site's support (else from the prior's median).
+    mom = image_moments(image, pixel_scale=pixel_scale)
+    for name, guess in (("size", mom.size), ("flux", mom.flux), ("centroid", mom.centroid)):
+        if name in sites and jnp.shape(sites[name]["value"]) == jnp.shape(guess):
+            inside = jnp.all(sites[name]["fn"].support(guess))
+            base[name] = jnp.where(inside & jnp.all(jnp.isfinite(guess)), guess, base[name])
+    e_sites = [k for k in sites if k in ELLIPTICITY_SITES]
+    if not e_sites:
+        return [base]
+    name = e_sites[0]
+    m = moments_ellipticity(image)
+    if name == "e":
+        t = 2 * np.pi * np.arange(n_angles) / n_angles
+        cands = [m, jnp.zeros(2)] + [jnp.array([r * np.cos(a), r * np.sin(a)]) for r in radii for a in t]
+    else:
+        comp = 0 if name == "e1" else 1
+        cands = [m[comp], jnp.zeros(())] + [jnp.asarray(sg * r) for r in radii for sg in (-1.0, 1.0)]
+    out = []
+    for c in cands:
+        s = dict(base)
+        s[name] = jnp.asarray(c, dtype=jnp.result_type(float))
+        out.append(s)
+    return out
+
+
+def _fit_one(image, noise_sigma, *, model, kwargs, key, radii, n_angles, n_starts, maxiter, gtol, newton_steps, tol, boundary, edge_radii):
+    sites = _latent_sites(model, kwargs, image, noise_sigma, key)
+    names = tuple(sorted(sites))
+    transforms = {k: biject_to(sites[k]["fn"].support) for k in names}
+
+    def logp_theta(theta: dict) -> jax.Array:
+        return log_density(model, (), dict(image=image, noise_sigma=noise_sigma, **kwargs), theta)[0]
+
+    cands = _candidates(sites, image, radii, n_angles, float(kwargs.get("pixel_scale", 1.0)))
+    x_cands = [{k: transforms[k].inv(c[k]) for k in names} for c in cands]
+    _, unravel_x = ravel_pytree(x_cands[0])
+    _, unravel_t = ravel_pytree({k: cands[0][k] for k in names})
+
+    def constrain(xf):
+        x = unravel_x(xf)
+        return {k: transforms[k](x[k]) for k in names}
+
+    def f(xf):  # -log p at T(x), no Jacobian: the minimiser is T^{-1}(mode in θ)
+        v = -logp_theta(constrain(xf))
+        return jnp.where(jnp.isfinite(v), v, jnp.inf)
+
+    def bfgs(x0):
+        # BFGS only has to reach the basin of the mode; the Newton polish below gives the
+        # precision (and Minimize's own success flag is not exposed anyway).
+        opt = Minimize(method="BFGS", options={"maxiter": maxiter, "gtol": gtol})
+        state = opt.init(x0)
+        (_, _), state = opt.eval_and_update(lambda x: (f(x) / f_scale, None), state)
+        return opt.get_params(state)
+
+    # Coarse search: evaluate every candidate, run BFGS from the best n_starts.
+    x_all = jnp.stack([ravel_pytree(xc)[0] for xc in x_cands])
+    f_all = jax.vmap(f)(x_all)
+    order = jnp.argsort(jnp.where(jnp.isfinite(f_all), f_all, jnp.inf))
+    x0s = x_all[order[: min(n_starts, x_all.shape[0])]]
+    # BFGS starts with a unit inverse Hessian: scale f (which grows as 1/sigma^2) to O(1).
+    f_best = f_all[order[0]]
+    f_scale = jax.lax.stop_gradient(jnp.where(jnp.isfinite(f_best), jnp.maximum(1.0, jnp.abs(f_best)), 1.0))
+    xs = jax.vmap(bfgs)(x0s)
+
+    # Newton polish of every BFGS end point on the exact Hessian, backtracking line search.
+    grad_f = jax.grad(f)
+    hess_f = jax.hessian(f)
+    alphas = 2.0 ** -jnp.arange(8.0)
+
+    def newton(carry, _):
+        x, n_used = carry
+        g, h = grad_f(x), hess_f(x)
+        evals, evecs = jnp.linalg.eigh(0.5 * (h + h.T))
+        shift = jnp.maximum(0.0, 1e-8 * jnp.max(jnp.abs(evals)) - jnp.min(evals))
+        step = -evecs @ ((evecs.T @ g) / (evals + shift))
+        trial = x[None, :] + alphas[:, None] * step[None, :]
+        ft = jax.vmap(f)(trial)
+        j = jnp.argmin(ft)
+        ok = jnp.all(jnp.isfinite(step))
+        better = jnp.isfinite(ft[j]) & (ft[j] <= f(x)) & ok
+        # In the quadratic region f cannot resolve the decrease any more (it is below
+        # rounding): take the full Newton step.
+        quadratic = ok & (-(g @ step) < 1e-8) & jnp.isfinite(ft[0]) & (jnp.min(evals) > 0)
+        new = jnp.where(quadratic, trial[0], jnp.where(better, trial[j], x))
+        return (new, n_used + jnp.any(new != x).astype(jnp.int32)), None
+
+    def polish(x):
+        (x, n_iter), _ = jax.lax.scan(newton, (x, jnp.int32(0)), None, length=newton_steps)
+        return (x, n_iter) + _diagnose(constrain(x))
+
+    def logp_flat(tf):
+        return logp_theta(unravel_t(tf))
+
+    def _diagnose(theta):
+        theta_flat, _ = ravel_pytree(theta)
+        lp = logp_flat(theta_flat)
+        g = jax.grad(logp_flat)(theta_flat)
+        h = -jax.hessian(logp_flat)(theta_flat)
+        h = 0.5 * (h + h.T)
+        pd = jnp.min(jnp.linalg.eigvalsh(h)) > 0
+        dec = g @ jnp.linalg.solve(h, g)
+        finite = jnp.isfinite(lp) & jnp.all(jnp.isfinite(theta_flat)) & jnp.all(jnp.isfinite(g)) & jnp.all(jnp.isfinite(h))
+        on_edge = jnp.array(False)
+        for k in names:
+            if k in ELLIPTICITY_SITES:
+                on_edge = on_edge | (jnp.linalg.norm(jnp.atleast_1d(theta[k])) > 1.0 - boundary)
+        status = jnp.where(
+            ~finite,
+            FitStatus.NON_FINITE,
+            jnp.where(
+                on_edge,
+                FitStatus.ON_BOUNDARY,
+                jnp.where(~pd, FitStatus.NOT_A_MAXIMUM, jnp.where(dec < tol, FitStatus.CONVERGED, FitStatus.MAX_ITERATIONS)),
+            ),
+        ).astype(jnp.int32)
+        return theta_flat, lp, jnp.linalg.norm(g), dec, h, status
+
+    xs, n_iters, flats, lps, gns, decs, hs, statuses = jax.vmap(polish)(xs)
+    # The winner: the highest log density (the global mode, even when it is a boundary
+    # point: then the galaxy is flagged rather than given a lower local mode); among end
+    # points of equal density (the same mode from two starts) a converged one.
+    score = jnp.where(jnp.isfinite(lps), lps, -jnp.inf) + 1e-9 * (statuses == FitStatus.CONVERGED)
+    w = jnp.argmax(score)
+    theta = constrain(xs[w])
+    status = statuses[w]
+    # Edge probe: if the density near |e| = 1 beats the interior mode, the global supremum is
+    # on the boundary (a needle-like ML fit): flag it instead of reporting a local mode.
+    e_names = [k for k in names if k in ELLIPTICITY_SITES]
+    if e_names:
+        name = e_names[0]
+        if name == "e":
+            t = 2 * np.pi * np.arange(16) / 16
+            probes = [jnp.array([r * np.cos(a), r * np.sin(a)]) for r in edge_radii for a in t]
+        else:
+            probes = [jnp.asarray(sg * r) for r in edge_radii for sg in (-1.0, 1.0)]
+        if probes:
+            x_edge = jnp.stack([ravel_pytree({**{k: transforms[k].inv(theta[k]) for k in names}, name: transforms[name].inv(p)})[0] for p in probes])
+            lp_edge = -jax.vmap(f)(x_edge)
+            beaten = jnp.nanmax(jnp.where(jnp.isfinite(lp_edge), lp_edge, -jnp.inf)) > lps[w] + 1e-9
+            status = jnp.where((status == FitStatus.CONVERGED) & beaten, FitStatus.ON_BOUNDARY, status).astype(jnp.int32)
+    return theta, flats[w], lps[w], gns[w], decs[w], hs[w], n_iters[w], order[w].astype(jnp.int32), status
+
+
+def _freeze(obj: Any) -> Any:
+    """A hashable fingerprint of model arguments (values, not identities, where possible)."""
+    if obj is None or isinstance(obj, (str, bool, int, float, complex)):
+        return (type(obj).__name__, obj)
+    if isinstance(obj, (tuple, list)):
+        return ("seq", tuple(_freeze(o) for o in obj))
+    if isinstance(obj, dict):
+        return ("dict", tuple(sorted((str(k), _freeze(v)) for k, v in obj.items())))
+    if isinstance(obj, (np.ndarray, jax.Array, np.generic)):
+        if isinstance(obj, jax.core.Tracer):
+            return ("id", id(obj))
+        a = np.asarray(obj)
+        return ("array", a.shape, str(a.dtype), a.tobytes())
+    if isinstance(obj, numpyro.distributions.Distribution):
+        leaves, treedef = jax.tree_util.tree_flatten(obj)
+        return ("dist", type(obj).__qualname__, str(treedef), tuple(_freeze(v) for v in leaves))
+    if callable(obj):
+        return ("callable", id(obj))
+    return ("id", id(obj))
+
+
+_RUNNERS: dict = {}
+_MAX_RUNNERS = 32
+
+
+def _runner(model, kwargs, settings: dict, per_gal: bool):
+    """A jitted, vmapped single-galaxy fit, cached on the model and the values of its arguments."""
+    key = (id(model), _freeze(kwargs), _freeze(settings), per_gal)
+    if key not in _RUNNERS:
+        one = partial(_fit_one, model=model, kwargs=kwargs, **settings)
+        run = jax.jit(jax.vmap(one, in_axes=(0, 0 if per_gal else None)))
+        if len(_RUNNERS) >= _MAX_RUNNERS:
+            _RUNNERS.pop(next(iter(_RUNNERS)))
+        _RUNNERS[key] = (model, run)  # holding the model keeps its id unique
+    return _RUNNERS[key][1]
+
+
+def _spec_of(model, kwargs, image, noise_sigma, key) -> FitSpec:
+    sites = _latent_sites(model, kwargs, image, noise_sigma, key)
+    names = tuple(sorted(sites))
+    return FitSpec(model=model, model_kwargs=dict(kwargs), names=names, shapes=tuple(tuple(jnp.shape(sites[k]["value"])) for k in names))
+
+
+def fit_map(
+    model: Callable,
+    images: jax.Array,
+    *,
+    noise_sigma: jax.Array,
+    radii: tuple[float, ...] = (0.25, 0.5, 0.75, 0.9, 0.97),
+    n_angles: int = 8,
+    n_starts: int = 3,
+    maxiter: int = 50,
+    gtol: float = 1e-5,
+    newton_steps: int = 6,
+    tol: float = 1e-16,
+    boundary: float = 1e-3,
+    edge_radii: tuple[float, ...] = (0.99, 0.995, 0.999),
+    batch_size: int = 4096,
+    key: jax.Array | None = None,
+    nan_policy: str = "raise",
+    **model_kwargs: Any,
+) -> MapFit:
+    r"""Mode of the posterior (or likelihood) of ``model`` for one stamp or a batch.
+
+    Args:
+        model: a NumPyro model taking ``image`` and ``noise_sigma`` keywords with an observed
+            site ``image`` (e.g. :func:`~numpyro_shapes.models.galaxy_model`).
+        images: ``(ny, nx)`` or ``(n, ny, nx)``.
+        noise_sigma: pixel noise: a scalar, ``(n,)`` per galaxy, a ``(ny, nx)`` map, or
+            ``(n, ny, nx)`` maps.
+        radii: radii of the polar grid of candidate ellipticities (1-D models: ``±radii``).
+        n_angles: angles per radius of that grid.
+        n_starts: BFGS runs per galaxy, from the best candidates (the log density is
+            evaluated at every candidate: the moments estimate, ``e = 0`` and the grid).
+        maxiter: BFGS iteration limit per start.
+        gtol: BFGS gradient tolerance (the basin only; Newton steps give the precision).
+        newton_steps: Newton polishing steps after BFGS.
+        tol: convergence threshold on the Newton decrement ``λ²`` (posterior-width units).
+        boundary: a fit with ``1 - |e| < boundary`` is flagged ``ON_BOUNDARY``.
+        edge_radii: ellipticity moduli probed (16 angles each) after the fit: if the density
+            there beats the mode found, the supremum is at the edge and the galaxy is flagged
+            ``ON_BOUNDARY`` (``()`` switches the probe off).
+        batch_size: galaxies per compiled chunk (bounds memory for large catalogues).
+        key: PRNG key for the median initialisation of non-ellipticity sites.
+        nan_policy: ``"raise"`` (default) rejects NaN/inf pixels with a typed error;
+            ``"flag"`` fits every stamp and flags those galaxies ``NON_FINITE``, leaving the
+            rest of the batch untouched.
+        **model_kwargs: fixed arguments of ``model`` (``flux=``, ``prior=``, ``free=``, ...).
+
+    Returns:
+        :class:`MapFit` with a leading galaxy axis (length 1 for a single stamp).
+
+    Raises:
+        ShapesPrecisionError: x64 is off.
+        ShapesValueError / ShapesShapeError: bad images or ``noise_sigma``.
+    """
+    require_x64("fit_map")
+    if nan_policy not in ("raise", "flag"):
+        raise ShapesValueError(f"nan_policy must be 'raise' or 'flag', got {nan_policy!r}")
+    if nan_policy == "raise":
+        shape = check_image("images", images)
+    else:  # non-finite stamps are fitted and come back flagged NON_FINITE
+        shape = tuple(jnp.shape(images))
+        if len(shape) not in (2, 3) or min(shape) == 0:
+            raise ShapesShapeError(f"images must be 2-D or 3-D and non-empty, got shape {shape}")
+    images = jnp.asarray(images, dtype=jnp.float64)
+    if len(shape) == 2:
+        images = images[None]
+    n, ny, nx = images.shape
+    check_positive("noise_sigma", noise_sigma)
+    sig = jnp.asarray(noise_sigma, dtype=jnp.float64)
+    if sig.ndim == 1:
+        if sig.shape[0] != n:
+            raise ShapesShapeError(f"noise_sigma of shape {sig.shape} must have one value per galaxy ({n})")
+        sig = sig[:, None, None]
+    try:
+        sig = jnp.broadcast_to(sig, (n, ny, nx)) if sig.ndim == 3 else sig
+        jnp.broadcast_shapes(sig.shape, (n, ny, nx))
+    except ValueError:
+        raise ShapesShapeError(f"noise_sigma of shape {jnp.shape(noise_sigma)} does not broadcast to images {(n, ny, nx)}") from None
+    per_gal = sig.ndim == 3
+    if int(batch_size) < 1:
+        raise ShapesValueError(f"batch_size must be >= 1, got {batch_size!r}")
+    key = jax.random.PRNGKey(0) if key is None else key
+
+    sig0 = sig[0] if per_gal else sig
+    spec = _spec_of(model, model_kwargs, images[0], sig0, key)
+    settings = dict(
+        key=key, radii=tuple(float(r) for r in radii), n_angles=int(n_angles), n_starts=int(n_starts),
+        maxiter=int(maxiter), gtol=float(gtol), newton_steps=int(newton_steps), tol=float(tol),
+        boundary=float(boundary), edge_radii=tuple(float(r) for r in edge_radii),
+    )
+    run = _runner(model, model_kwargs, settings, per_gal)
+
+    chunks = []
+    bs = min(int(batch_size), n)
+    for start in range(0, n, bs):
+        img = images[start : start + bs]
+        m = img.shape[0]
+        if m < bs:  # pad so every chunk reuses one compilation
+            img = jnp.concatenate([img, jnp.broadcast_to(img[-1:], (bs - m, ny, nx))])
+        s = sig[start : start + bs] if per_gal else sig
+        if per_gal and m < bs:
+            s = jnp.concatenate([s, jnp.broadcast_to(s[-1:], (bs - m,) + s.shape[1:])])
+        out = run(img, s)
+        chunks.append(jax.tree_util.tree_map(lambda a: a[:m], out))
+    theta, flat, lp, gn, dec, h, nit, best, status = jax.tree_util.tree_map(lambda *a: jnp.concatenate(a), *chunks)
+    noise_out = sig if per_gal else jnp.broadcast_to(sig, (n,) + sig.shape)
+    return MapFit(theta, flat, lp, gn, dec, h, nit, best, status, noise_out, spec)

@@ -1,0 +1,126 @@
+"""First-order noise bias: toy models with exact answers, two independent routes, scaling."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import numpyro
+import numpyro.distributions as dist
+import pytest
+
+from numpyro_shapes import EllipticityPrior, EllipticityPrior1D, galaxy_model
+from numpyro_shapes.bias import noise_bias
+from numpyro_shapes.errors import ShapesValueError
+from numpyro_shapes.render import flux_from_peak
+
+FLUX = float(flux_from_peak(jnp.array([0.3, 0.0]), 1.2))
+
+
+def _square(image=None, noise_sigma=1.0, n=5):
+    """y_j = beta^2 + N(0, sigma^2), j = 1..n: the MLE is sqrt(mean(y))."""
+    beta = numpyro.sample("beta", dist.Uniform(0.01, 10.0))
+    numpyro.sample("image", dist.Normal(jnp.full(n, beta**2), noise_sigma).to_event(1), obs=image)
+
+
+def _exact_sqrt_mean_bias(beta, s):
+    """E[sqrt(ybar)] - beta with ybar ~ N(beta^2, s^2), by 200-point Gauss-Hermite."""
+    z, w = np.polynomial.hermite_e.hermegauss(200)
+    y = beta**2 + s * z
+    return float(np.sum(w * np.sqrt(np.maximum(y, 0.0))) / np.sum(w) - beta)
+
+
+@pytest.mark.parametrize("method", ["gaussian", "loglik"])
+@pytest.mark.parametrize("beta,sigma,n", [(1.0, 0.1, 5), (0.7, 0.05, 3), (2.0, 0.4, 8)])
+def test_square_toy_first_order_is_exact_series_term(method, beta, sigma, n):
+    terms = noise_bias(_square, {"beta": beta}, noise_sigma=sigma, n=n, method=method)
+    s2 = sigma**2 / n
+    b1 = -s2 / (8 * beta**3)
+    np.testing.assert_allclose(terms.first_order[0], b1, rtol=1e-10)
+    np.testing.assert_allclose(terms.fisher[0, 0], n * 4 * beta**2 / sigma**2, rtol=1e-12)
+    np.testing.assert_allclose(terms.prior, 0.0, atol=1e-14)  # flat prior
+    # the exact bias differs from b1 by the second-order term -15 s^4/(128 beta^7) (+ O(s^6))
+    exact = _exact_sqrt_mean_bias(beta, np.sqrt(s2))
+    b2 = -15 * s2**2 / (128 * beta**7)
+    assert abs(exact - b1 - b2) < 0.1 * abs(b2)
+    assert abs(exact - b1) > 0.5 * abs(b2)  # and the second-order term really is there
+
+
+def _expo(image=None, noise_sigma=1.0, template=None):
+    """mu_p = a_p exp(beta): the MLE is log(sum a d / sum a^2); bias -1/(2F) exactly to first order."""
+    beta = numpyro.sample("beta", dist.Normal(0.0, 100.0))
+    numpyro.sample("image", dist.Normal(template * jnp.exp(beta), noise_sigma).to_event(1), obs=image)
+
+
+def test_exponential_toy_against_closed_form_and_monte_carlo():
+    a = jnp.array([0.5, 1.0, 2.0, 1.5])
+    beta, sigma = 0.3, 0.2
+    terms = noise_bias(_expo, {"beta": beta}, noise_sigma=sigma, template=a)
+    fisher = float(jnp.sum(a**2) * np.exp(2 * beta) / sigma**2)
+    np.testing.assert_allclose(terms.first_order[0], -1 / (2 * fisher), rtol=1e-10)
+    # Monte Carlo of the exact MLE log(A_hat), A_hat ~ N(e^beta, sigma^2 / sum a^2)
+    rng = np.random.default_rng(0)
+    a_hat = np.exp(beta) + sigma / np.sqrt(float(jnp.sum(a**2))) * rng.standard_normal(2_000_000)
+    est = np.log(a_hat) - beta
+    mean, err = est.mean(), est.std() / np.sqrt(est.size)
+    b2 = -1 / (4 * fisher**2)  # next term of E log(A_hat): -var^2 3/(4 A^4) + ... ; keep as scale only
+    assert abs(mean - float(terms.first_order[0])) < 4 * err + 10 * abs(b2)
+    assert abs(mean) > 10 * err  # the bias is really detected
+
+
+def _linear_gauss_prior(image=None, noise_sigma=1.0, template=None, m0=0.0, tau=1.0):
+    beta = numpyro.sample("beta", dist.Normal(m0, tau))
+    numpyro.sample("image", dist.Normal(template * beta, noise_sigma).to_event(1), obs=image)
+
+
+def test_map_prior_shift_against_exact_posterior_mode():
+    """Linear model + Gaussian prior: no noise bias; E[MAP] - beta = (m0-beta)/tau^2/(F+1/tau^2)."""
+    a = jnp.linspace(0.5, 2.0, 6)
+    beta, m0, tau, sigma = 0.4, 0.0, 0.5, 0.05
+    terms = noise_bias(_linear_gauss_prior, {"beta": beta}, noise_sigma=sigma, template=a, m0=m0, tau=tau)
+    fisher = float(jnp.sum(a**2)) / sigma**2
+    np.testing.assert_allclose(terms.first_order, 0.0, atol=1e-15)
+    np.testing.assert_allclose(terms.prior[0], (m0 - beta) / tau**2 / fisher, rtol=1e-12)
+    exact = (m0 - beta) / tau**2 / (fisher + 1 / tau**2)
+    # first order in 1/F: relative difference is 1/(F tau^2)
+    np.testing.assert_allclose(terms.prior[0], exact, rtol=1.01 / (fisher * tau**2))
+
+
+@pytest.mark.parametrize("free,params,prior", [
+    ("e", {"e": jnp.array([-0.2, 0.4])}, EllipticityPrior(0.3)),
+    ("e1", {"e1": 0.3}, EllipticityPrior1D(0.3)),
+])
+def test_galaxy_two_routes_agree(free, params, prior):
+    kw = dict(noise_sigma=0.05, flux=FLUX, free=free, prior=prior)
+    g = noise_bias(galaxy_model, params, method="gaussian", **kw)
+    l = noise_bias(galaxy_model, params, method="loglik", **kw)
+    np.testing.assert_allclose(g.first_order, l.first_order, rtol=1e-12, atol=1e-14 * float(jnp.max(jnp.abs(g.first_order))))
+    np.testing.assert_allclose(g.fisher, l.fisher, rtol=1e-12)
+    if prior is None:
+        np.testing.assert_allclose(g.prior, 0.0, atol=1e-14)
+    else:
+        assert np.all(np.abs(np.asarray(g.prior)) > 0)
+
+
+def test_galaxy_bias_scales_as_inverse_snr_squared():
+    p = {"e1": 0.3}
+    b1 = noise_bias(galaxy_model, p, noise_sigma=0.05, flux=FLUX, free="e1", prior=EllipticityPrior1D(0.3))
+    b2 = noise_bias(galaxy_model, p, noise_sigma=0.10, flux=FLUX, free="e1", prior=EllipticityPrior1D(0.3))
+    np.testing.assert_allclose(b2.first_order / b1.first_order, 4.0, rtol=1e-12)  # ∝ sigma^2 ∝ nu^-2
+    np.testing.assert_allclose(b2.prior / b1.prior, 4.0, rtol=1e-12)  # F^-1 ∝ sigma^2 too
+
+
+def test_six_parameter_terms_and_errors():
+    import numpyro.distributions as d
+
+    kw = dict(noise_sigma=0.05, size=d.LogNormal(0.0, 1.0), flux=d.Normal(FLUX, 100.0),
+              centroid=d.Normal(jnp.zeros(2), 10.0).to_event(1))
+    params = {"e": jnp.array([0.2, 0.0]), "size": 1.2, "flux": FLUX, "centroid": jnp.zeros(2)}
+    t = noise_bias(galaxy_model, params, **kw)
+    assert t.names == ("centroid[0]", "centroid[1]", "e[0]", "e[1]", "flux", "size")
+    l = noise_bias(galaxy_model, params, method="loglik", **kw)
+    np.testing.assert_allclose(t.first_order, l.first_order, rtol=1e-10, atol=1e-13)
+    # symmetry: a galaxy at the stamp centre with e2 = 0 has no centroid or e2 bias
+    np.testing.assert_allclose(np.asarray(t.first_order)[[0, 1, 3]], 0.0, atol=1e-12)
+    with pytest.raises(ShapesValueError, match="missing"):
+        noise_bias(galaxy_model, {"e": jnp.array([0.2, 0.0])}, **kw)
+    with pytest.raises(ShapesValueError, match="method"):
+        noise_bias(galaxy_model, {"e": jnp.array([0.2, 0.0])}, noise_sigma=0.05, flux=FLUX, method="mc")

@@ -1,0 +1,285 @@
+"""MAP/MLE fitting: the mode in the model's own parameters, global modes, flags, batches."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import numpyro
+import numpyro.distributions as dist
+import pytest
+from numpyro.infer import SVI, Trace_ELBO
+from numpyro.infer.autoguide import AutoLaplaceApproximation
+from numpyro.infer.util import log_density
+from numpyro.optim import Minimize
+
+from numpyro_shapes import EllipticityPrior, EllipticityPrior1D, galaxy_model, sims
+from numpyro_shapes.errors import ShapesPrecisionError, ShapesShapeError, ShapesValueError
+from numpyro_shapes.fit import FitStatus, fit_map, moments_ellipticity
+from numpyro_shapes.render import flux_from_peak, gaussian_image
+
+E_REF = jnp.array([0.3, 0.0])
+FLUX = float(flux_from_peak(E_REF, 1.2))
+
+
+def _toy(image=None, noise_sigma=1.0):
+    """x ~ LogNormal(0, 1/2): mode exp(-1/4) in x; the log-space (unconstrained) mode is 1."""
+    numpyro.sample("x", dist.LogNormal(0.0, 0.5))
+    numpyro.sample("image", dist.Normal(0.0, noise_sigma).expand(jnp.shape(image)).to_event(2), obs=image)
+
+
+def test_mode_is_in_model_parameters_not_unconstrained_space():
+    img = jnp.zeros((3, 3))
+    res = fit_map(_toy, img, noise_sigma=1.0)
+    assert res.status_names() == ["CONVERGED"]
+    np.testing.assert_allclose(res.params["x"][0], np.exp(-0.25), rtol=0, atol=1e-8)
+    # NumPyro's Laplace approximation finds the mode of the unconstrained density: x = 1.
+    guide = AutoLaplaceApproximation(_toy)
+    svi = SVI(_toy, guide, Minimize(), Trace_ELBO())
+    state = svi.init(jax.random.PRNGKey(0), image=img, noise_sigma=1.0)
+    state, _ = svi.update(state, image=img, noise_sigma=1.0)
+    x_unc = guide.median(svi.get_params(state))["x"]
+    np.testing.assert_allclose(x_unc, 1.0, atol=1e-4)
+    assert abs(x_unc - res.params["x"][0]) > 0.2
+    # Laplace covariance in x: -d2/dx2 log p at the mode = (1 + 1/s^2 ... ) checked by autodiff
+    lp = lambda x: dist.LogNormal(0.0, 0.5).log_prob(x)
+    np.testing.assert_allclose(res.hessian[0, 0, 0], -jax.hessian(lp)(np.exp(-0.25)), rtol=1e-10)
+
+
+def _grid_mode_2d(logp, n_coarse=0.05, levels=12, half=5, shrink=4.0):
+    """Brute force: coarse grid over the disk, then zoomed grids around the best point."""
+    h = n_coarse
+    g = np.arange(-1 + h / 2, 1, h)
+    e1, e2 = np.meshgrid(g, g, indexing="ij")
+    pts = np.stack([e1.ravel(), e2.ravel()], -1)
+    pts = pts[np.sum(pts**2, -1) < 0.98**2]
+    vals = logp(jnp.asarray(pts))
+    best = pts[int(jnp.nanargmax(vals))]
+    k = np.arange(-half, half + 1)
+    for _ in range(levels):
+        h /= shrink
+        d1, d2 = np.meshgrid(k * h, k * h, indexing="ij")
+        cand = best + np.stack([d1.ravel(), d2.ravel()], -1)
+        best = cand[int(jnp.nanargmax(logp(jnp.asarray(cand))))]
+    return best, h
+
+
+def _batched_grid_modes(images, sigma, **kw):
+    def logp_one(img):
+        def f(e):
+            return log_density(galaxy_model, (), dict(image=img, noise_sigma=sigma, flux=FLUX, **kw), {"e": e})[0]
+
+        return jax.vmap(f)
+
+    fns = [jax.jit(logp_one(img)) for img in images]
+    return np.array([_grid_mode_2d(f)[0] for f in fns])
+
+
+@pytest.fixture(scope="module")
+def nu10_stamps():
+    return sims.noisy_stamps(jax.random.PRNGKey(10), jnp.tile(E_REF, (200, 1)), snr=10.0)
+
+
+@pytest.mark.parametrize("prior", [EllipticityPrior(0.3), None], ids=["MAP", "MLE"])
+def test_global_mode_matches_brute_force_grid(nu10_stamps, prior):
+    n = 150 if prior is not None else 100
+    images, sigma = nu10_stamps.image[:n], float(nu10_stamps.noise_sigma)
+    res = fit_map(galaxy_model, images, noise_sigma=sigma, flux=FLUX, prior=prior)
+    counts = res.status_counts()
+    # A MAP always has an interior mode (the prior vanishes at |e| = 1). A few ML stamps at
+    # nu = 10 have none (the likelihood keeps rising towards a needle, |e| -> 1): they must be
+    # flagged ON_BOUNDARY, never reported converged, and nothing else may fail.
+    assert counts["CONVERGED"] + counts["ON_BOUNDARY"] == n, counts
+    if prior is not None:
+        assert counts["ON_BOUNDARY"] == 0
+    assert counts["ON_BOUNDARY"] <= 0.1 * n
+    # Brute force on a vectorised grid of the same log density, all stamps at once.
+    def logp(img, e):
+        return log_density(galaxy_model, (), dict(image=img, noise_sigma=sigma, flux=FLUX, prior=prior), {"e": e})[0]
+
+    grid_f = jax.jit(jax.vmap(jax.vmap(logp, in_axes=(None, 0)), in_axes=(0, None)))
+    grid_b = jax.jit(jax.vmap(jax.vmap(logp, in_axes=(None, 0)), in_axes=(0, 0)))
+    h = 0.05
+    g = np.arange(-1 + h / 2, 1, h)
+    pts = np.stack(np.meshgrid(g, g, indexing="ij"), -1).reshape(-1, 2)
+    pts = pts[np.sum(pts**2, -1) < 0.98**2]
+    vals = np.nan_to_num(np.asarray(grid_f(images, jnp.asarray(pts))), nan=-np.inf)
+    # Zoom in around each of the 4 best coarse points (modes can be close in density), keep
+    # the best end point.
+    top = 4
+    best = pts[np.argsort(-vals, axis=1)[:, :top]].reshape(n * top, 2)
+    imgs = jnp.repeat(images, top, axis=0)
+    k = np.arange(-5, 6)
+    for _ in range(12):
+        h /= 4.0
+        off = np.stack(np.meshgrid(k * h, k * h, indexing="ij"), -1).reshape(-1, 2)
+        cand = best[:, None, :] + off[None]
+        v = np.asarray(grid_b(imgs, jnp.asarray(cand)))
+        best = cand[np.arange(n * top), np.nanargmax(v, axis=1)]
+    lp_end = np.asarray(jax.vmap(logp)(imgs, jnp.asarray(best))).reshape(n, top)
+    best = best.reshape(n, top, 2)[np.arange(n), np.nanargmax(lp_end, axis=1)]
+    ok = np.asarray(res.converged)
+    err = np.max(np.abs(np.asarray(res.params["e"]) - best), axis=1)[ok]
+    assert np.max(err) < 1e-6, f"worst |e_fit - e_grid| = {np.max(err):.3g}"
+    # Every fit (boundary ones included) is at least as probable as the grid's best point.
+    lp_grid = np.asarray(jax.vmap(logp)(images, jnp.asarray(best)))
+    assert np.all(np.asarray(res.log_density) >= lp_grid - 1e-9)
+    edge = ~ok
+    assert np.all(np.linalg.norm(np.asarray(res.params["e"])[edge], axis=1) > 0.99)
+
+
+def test_one_component_fit_matches_grid(key):
+    st = sims.noisy_stamps(key, jnp.tile(E_REF, (40, 1)), snr=10.0)
+    sigma = float(st.noise_sigma)
+    prior = EllipticityPrior1D(0.3)
+    res = fit_map(galaxy_model, st.image, noise_sigma=sigma, flux=FLUX, prior=prior, free="e1")
+    assert np.all(res.converged)
+    assert res.ellipticity().shape == (40, 2)
+    np.testing.assert_array_equal(res.ellipticity()[:, 1], 0.0)
+
+    def logp(img, x):
+        return log_density(galaxy_model, (), dict(image=img, noise_sigma=sigma, flux=FLUX, prior=prior, free="e1"), {"e1": x})[0]
+
+    vv = jax.jit(jax.vmap(jax.vmap(logp, in_axes=(None, 0)), in_axes=(0, 0)))
+    grid = np.linspace(-0.99, 0.99, 1999)
+    best = grid[np.argmax(np.asarray(vv(st.image, jnp.tile(grid, (40, 1)))), axis=1)]
+    h = grid[1] - grid[0]
+    for _ in range(12):
+        h /= 4.0
+        cand = best[:, None] + h * np.arange(-5, 6)[None]
+        best = cand[np.arange(40), np.argmax(np.asarray(vv(st.image, jnp.asarray(cand))), axis=1)]
+    assert np.max(np.abs(np.asarray(res.params["e1"]) - best)) < 1e-6
+
+
+def test_no_failures_at_nu10_and_nu20():
+    """Paper setup, MLE and MAP: none of 200 (nu=10) or 100 (nu=20) stamps fails."""
+    for nu, n in ((10.0, 200), (20.0, 100)):
+        st = sims.noisy_stamps(jax.random.PRNGKey(int(nu)), jnp.tile(E_REF, (n, 1)), snr=nu)
+        for prior in (None, EllipticityPrior(0.3)):
+            res = fit_map(galaxy_model, st.image, noise_sigma=st.noise_sigma, flux=FLUX, prior=prior, batch_size=100)
+            counts = res.status_counts()
+            failed = counts["MAX_ITERATIONS"] + counts["NOT_A_MAXIMUM"] + counts["NON_FINITE"]
+            assert failed == 0, counts
+            if prior is not None or nu >= 20:
+                assert counts["CONVERGED"] == n, counts
+
+
+@pytest.mark.slow
+def test_failure_rate_below_one_in_a_thousand_at_nu10():
+    n = 10000
+    st = sims.noisy_stamps(jax.random.PRNGKey(99), jnp.tile(E_REF, (n, 1)), snr=10.0)
+    for prior in (None, EllipticityPrior(0.3)):
+        res = fit_map(galaxy_model, st.image, noise_sigma=st.noise_sigma, flux=FLUX, prior=prior)
+        c = res.status_counts()
+        assert c["MAX_ITERATIONS"] + c["NOT_A_MAXIMUM"] + c["NON_FINITE"] < n / 1000, c
+        if prior is not None:
+            assert c["ON_BOUNDARY"] == 0, c
+
+
+def test_six_parameter_fit_pulls_have_unit_variance(key):
+    """e + size + flux + centroid free at S/N 40: truth recovered, Laplace errors honest."""
+    n = 100
+    st = sims.noisy_stamps(key, jnp.tile(jnp.array([0.2, -0.1]), (n, 1)), snr=40.0, centroid=jnp.array([0.2, -0.3]))
+    kw = dict(
+        prior=EllipticityPrior(0.3),
+        size=dist.LogNormal(jnp.log(1.2), 0.5),
+        flux=dist.Normal(FLUX, 10 * FLUX),
+        centroid=dist.Normal(jnp.zeros(2), 2.0).to_event(1),
+    )
+    res = fit_map(galaxy_model, st.image, noise_sigma=st.noise_sigma, n_starts=1, **kw)
+    assert res.status_counts()["CONVERGED"] == n
+    assert res.spec.flat_names == ("centroid[0]", "centroid[1]", "e[0]", "e[1]", "flux", "size")
+    truth = np.array([0.2, -0.3, 0.2, -0.1, float(st.flux[0]), 1.2])
+    cov = np.linalg.inv(np.asarray(res.hessian))
+    sd = np.sqrt(np.einsum("nii->ni", cov))
+    pulls = (np.asarray(res.flat) - truth) / sd
+    assert np.all(np.abs(pulls.mean(0)) < 4 / np.sqrt(n)), pulls.mean(0)
+    assert np.all(np.abs(pulls.var(0) - 1) < 4 * np.sqrt(2 / n)), pulls.var(0)
+
+
+def test_failing_galaxy_is_flagged_not_propagated(key):
+    st = sims.noisy_stamps(key, jnp.tile(E_REF, (6, 1)), snr=15.0)
+    good = fit_map(galaxy_model, st.image, noise_sigma=st.noise_sigma, flux=FLUX, prior=EllipticityPrior(0.3), n_starts=1)
+    bad_img = st.image.at[2, 4, 4].set(jnp.nan)
+    with pytest.raises(ShapesValueError, match="NaN"):
+        fit_map(galaxy_model, bad_img, noise_sigma=st.noise_sigma, flux=FLUX, prior=EllipticityPrior(0.3))
+    bad = fit_map(galaxy_model, bad_img, noise_sigma=st.noise_sigma, flux=FLUX, prior=EllipticityPrior(0.3), nan_policy="flag", n_starts=1)
+    assert bad.status_names()[2] == "NON_FINITE"
+    others = np.array([0, 1, 3, 4, 5])
+    assert np.all(np.asarray(bad.status)[others] == FitStatus.CONVERGED)
+    np.testing.assert_allclose(bad.flat[others], good.flat[others], atol=1e-12)
+
+
+def test_boundary_mode_is_flagged():
+    """A noise-free infinitely thin line: the 1-D MLE runs to e1 -> 1 and is flagged."""
+    x_strip = gaussian_image(jnp.array([0.999999, 0.0]), 1.2, FLUX)
+    res = fit_map(galaxy_model, x_strip, noise_sigma=1e-3, flux=FLUX, free="e1")
+    assert res.status_names() == ["ON_BOUNDARY"]
+    assert res.params["e1"][0] > 0.999
+
+
+def test_single_stamp_per_galaxy_noise_and_dataset(key):
+    st = sims.noisy_stamps(key, sims.ring(4, 0.3), snr=30.0)
+    one = fit_map(galaxy_model, st.image[0], noise_sigma=st.noise_sigma, flux=FLUX, n_starts=1)
+    assert one.flat.shape == (1, 2) and one.hessian.shape == (1, 2, 2)
+    sig = jnp.full(4, st.noise_sigma)
+    many = fit_map(galaxy_model, st.image, noise_sigma=sig, flux=FLUX, n_starts=1)
+    np.testing.assert_allclose(many.flat[0], one.flat[0], atol=1e-10)
+    ds = many.to_dataset()
+    assert ds["estimate"].dims == ("galaxy", "param") and list(ds["param"].values) == ["e[0]", "e[1]"]
+    assert ds["status"].attrs["flag_meanings"].split()[0] == "CONVERGED"
+    # batch_size smaller than the batch gives the same answer
+    chunked = fit_map(galaxy_model, st.image, noise_sigma=sig, flux=FLUX, batch_size=3, n_starts=1)
+    np.testing.assert_allclose(chunked.flat, many.flat, atol=1e-12)
+
+
+def test_moments_start_is_close_at_high_snr():
+    img = gaussian_image(jnp.array([0.3, 0.2]), 2.0, 100.0, shape=(24, 24))
+    e = moments_ellipticity(img)
+    np.testing.assert_allclose(e, [0.3, 0.2], atol=0.02)
+
+
+def test_fit_errors(key):
+    st = sims.noisy_stamps(key, E_REF, snr=20.0)
+    with pytest.raises(ShapesShapeError, match="images"):
+        fit_map(galaxy_model, st.image[0, 0], noise_sigma=0.1, flux=FLUX)
+    with pytest.raises(ShapesValueError, match="noise_sigma"):
+        fit_map(galaxy_model, st.image, noise_sigma=-1.0, flux=FLUX)
+    with pytest.raises(ShapesShapeError, match="one value per galaxy"):
+        fit_map(galaxy_model, st.image, noise_sigma=jnp.ones(3), flux=FLUX)
+    with pytest.raises(ShapesValueError, match="nan_policy"):
+        fit_map(galaxy_model, st.image, noise_sigma=0.1, flux=FLUX, nan_policy="drop")
+    jax.config.update("jax_enable_x64", False)
+    try:
+        with pytest.raises(ShapesPrecisionError, match="jax_enable_x64"):
+            fit_map(galaxy_model, st.image, noise_sigma=0.1, flux=FLUX)
+    finally:
+        jax.config.update("jax_enable_x64", True)
+
+
+def test_bad_and_extreme_inputs_give_flags_or_typed_errors(key):
+    st = sims.noisy_stamps(key, jnp.tile(E_REF, (3, 1)), snr=20.0)
+    sigma = float(st.noise_sigma)
+    kw = dict(flux=FLUX, prior=EllipticityPrior(0.3), n_starts=1)
+    # all-NaN stamp in a batch: flagged, the others untouched
+    imgs = st.image.at[1].set(jnp.nan)
+    res = fit_map(galaxy_model, imgs, noise_sigma=sigma, nan_policy="flag", **kw)
+    assert res.status_names() == ["CONVERGED", "NON_FINITE", "CONVERGED"]
+    # a stamp of zeros: a valid answer (the MAP shrinks to the round galaxy) or a flag, never a silent NaN
+    zero = fit_map(galaxy_model, jnp.zeros((10, 10)), noise_sigma=sigma, **kw)
+    assert zero.status_names() == ["CONVERGED"] and np.all(np.isfinite(np.asarray(zero.flat)))
+    # pure noise (S/N -> 0): the MAP is the prior's mode, e = 0
+    noise_only = fit_map(galaxy_model, st.image, noise_sigma=1e6, **kw)
+    assert np.all(np.asarray(noise_only.converged))
+    np.testing.assert_allclose(noise_only.params["e"], 0.0, atol=1e-6)
+    # noise-free (S/N -> infinity): the truth, to high precision
+    clean = sims.noiseless_stamps(E_REF).image
+    exact = fit_map(galaxy_model, clean, noise_sigma=1e-6, flux=FLUX, n_starts=1)
+    assert exact.status_names() == ["CONVERGED"]
+    np.testing.assert_allclose(exact.params["e"][0], E_REF, atol=1e-8)
+    # a sigma map with a zero is a typed error; masking the pixel instead works
+    smap = jnp.full((10, 10), sigma).at[0, 0].set(0.0)
+    with pytest.raises(ShapesValueError, match="noise_sigma"):
+        fit_map(galaxy_model, st.image, noise_sigma=smap, **kw)
+    mask = jnp.ones((10, 10), bool).at[0, 0].set(False)
+    masked = fit_map(galaxy_model, st.image.at[:, 0, 0].set(1e3), noise_sigma=sigma, mask=mask, **kw)
+    plain = fit_map(galaxy_model, st.image, noise_sigma=sigma, mask=mask, **kw)
+    np.testing.assert_allclose(masked.flat, plain.flat, atol=1e-12)
