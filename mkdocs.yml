@@ -44,12 +44,14 @@ extra_javascript:
 nav:
   - Home: index.md
   - Conventions: conventions.md
+  - Derivations: derivations.md
   - API reference:
       - api/index.md
       - api/render.md
       - api/distributions.md
       - api/models.md
       - api/fit.md
+      - api/bias.md
       - api/sims.md
       - api/shear.md
       - api/errors.md

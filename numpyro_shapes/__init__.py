@@ -7,7 +7,8 @@ Importing the package changes no global JAX setting. Derivative-based results ne
 call ``jax.config.update("jax_enable_x64", True)`` first.
 """
 
-from . import distributions, errors, fit, models, render, shear, sims
+from . import bias, distributions, errors, fit, models, render, shear, sims
+from .bias import correct, noise_bias
 from .distributions import EllipticityPrior, EllipticityPrior1D, UniformDisk, unit_disk
 from .errors import ShapesError, ShapesPrecisionError, ShapesShapeError, ShapesValueError
 from .fit import FitStatus, MapFit, fit_map
@@ -16,6 +17,9 @@ from .models import galaxy_model
 __version__ = "0.1.0"
 
 __all__ = [
+    "bias",
+    "noise_bias",
+    "correct",
     "distributions",
     "errors",
     "fit",

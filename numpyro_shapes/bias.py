@@ -47,7 +47,7 @@ from numpyro import handlers
 
 from .errors import ShapesValueError, require_x64
 
-__all__ = ["BiasTerms", "noise_bias", "observation_site", "first_order_gaussian"]
+__all__ = ["BiasTerms", "Corrected", "noise_bias", "correct", "observation_site", "first_order_gaussian"]
 
 
 class BiasTerms(NamedTuple):
@@ -87,8 +87,13 @@ def _unwrap_normal(fn):
             raise ShapesValueError(f"the observation site must be a Normal (optionally masked / to_event); got {type(fn).__name__}")
 
 
-def observation_site(model: Callable, params: dict, obs_site: str = "image", **model_kwargs: Any):
-    """Mean, sigma and mask of the Gaussian observation site at ``params`` (from a trace)."""
+def observation_site(model: Callable, params: dict, obs_site: str = "image", **model_kwargs: Any) -> tuple:
+    """Mean, sigma and mask of the Gaussian observation site at ``params`` (from a trace).
+
+    Returns:
+        tuple: ``(loc, scale, weight, trace)`` -- the site's mean and standard deviation
+        (broadcast to the site's shape), 1/0 mask weights, and the full trace.
+    """
     tr = handlers.trace(handlers.seed(handlers.substitute(model, data=params), jax.random.PRNGKey(0))).get_trace(**model_kwargs)
     if obs_site not in tr:
         raise ShapesValueError(f"model has no site {obs_site!r}; sites: {sorted(tr)}")
@@ -99,7 +104,7 @@ def observation_site(model: Callable, params: dict, obs_site: str = "image", **m
     return loc, scale, w, tr
 
 
-def first_order_gaussian(jac: jax.Array, hess: jax.Array, weight: jax.Array):
+def first_order_gaussian(jac: jax.Array, hess: jax.Array, weight: jax.Array) -> tuple[jax.Array, jax.Array]:
     r"""Closed-form Gaussian-noise Cox–Snell bias from mean derivatives.
 
     Args:
@@ -108,7 +113,7 @@ def first_order_gaussian(jac: jax.Array, hess: jax.Array, weight: jax.Array):
         weight: ``(P,)`` $1/\sigma_p^2$ (0 for masked pixels).
 
     Returns:
-        ``(b, F)`` with $b_i = -\tfrac12 F^{-1}_{ij}\sum_p w_p\mu_{p,j}F^{-1}_{km}\mu_{p,km}$.
+        tuple: ``(b, F)`` with $b_i = -\tfrac12 F^{-1}_{ij}\sum_p w_p\mu_{p,j}F^{-1}_{km}\mu_{p,km}$.
     """
     fisher = jnp.einsum("p,pj,pk->jk", weight, jac, jac)
     finv = jnp.linalg.inv(fisher)
@@ -191,3 +196,60 @@ def noise_bias(
         s = jnp.shape(params[k])
         names += [k] if s == () else [f"{k}[{i}]" for i in range(int(jnp.size(params[k])))]
     return BiasTerms(b, prior_shift, fisher, tuple(names))
+
+
+class Corrected(NamedTuple):
+    """First-order bias-corrected estimates of a :class:`~numpyro_shapes.fit.MapFit`.
+
+    Attributes:
+        estimate: ``(n, k)`` $\\hat\\beta^{(1)} = \\hat\\beta - b^{(1)}(\\hat\\beta) - F^{-1}\\nabla L_p(\\hat\\beta)$;
+            NaN for galaxies whose fit did not converge (they must not enter any average).
+        raw: ``(n, k)`` the uncorrected modes.
+        noise: ``(n, k)`` the noise-bias term $b^{(1)}$ used.
+        prior: ``(n, k)`` the prior term used (0 for the MLE).
+        valid: ``(n,)`` True where the fit converged (and the correction is finite).
+        names: flattened parameter names.
+    """
+
+    estimate: jax.Array
+    raw: jax.Array
+    noise: jax.Array
+    prior: jax.Array
+    valid: jax.Array
+    names: tuple
+
+
+def correct(fit, order: int = 1) -> Corrected:
+    r"""The paper's post-processing transform, per galaxy: $\hat\beta^{(1)} = \hat\beta - b^{(1)}(\hat\beta)$.
+
+    The bias terms are evaluated at the estimate itself (the MLE/MAP as a proxy for the truth),
+    from the same model and arguments that were fitted, batched with ``vmap``.
+
+    Args:
+        fit: a :class:`~numpyro_shapes.fit.MapFit`.
+        order: 1 (first order). Second order is not implemented yet and raises.
+
+    Returns:
+        :class:`Corrected`.
+
+    Raises:
+        ShapesValueError: ``order`` other than 1.
+        ShapesPrecisionError: x64 is off.
+    """
+    require_x64("correct")
+    if order != 1:
+        raise ShapesValueError(f"order must be 1 (second-order correction is not implemented yet), got {order!r}")
+    spec = fit.spec
+    kwargs = {k: v for k, v in spec.model_kwargs.items()}
+    template = {n: jnp.zeros(s) for n, s in zip(spec.names, spec.shapes)}
+    _, unravel = ravel_pytree(template)
+
+    def one(flat, sigma):
+        t = noise_bias(spec.model, unravel(flat), noise_sigma=sigma, **kwargs)
+        return t.first_order, t.prior
+
+    b, p = jax.jit(jax.vmap(one))(fit.flat, fit.noise_sigma)
+    est = fit.flat - b - p
+    valid = fit.converged & jnp.all(jnp.isfinite(est), axis=-1)
+    est = jnp.where(valid[:, None], est, jnp.nan)
+    return Corrected(est, fit.flat, b, p, valid, spec.flat_names)

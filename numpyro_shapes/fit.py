@@ -327,14 +327,16 @@ def _fit_one(image, noise_sigma, *, model, kwargs, key, radii, n_angles, n_start
     # Newton polish of every BFGS end point on the exact Hessian, backtracking line search.
     grad_f = jax.grad(f)
     hess_f = jax.hessian(f)
-    alphas = 2.0 ** -jnp.arange(8.0)
+    alphas = 2.0 ** -jnp.arange(12.0)
 
     def newton(carry, _):
         x, n_used = carry
         g, h = grad_f(x), hess_f(x)
         evals, evecs = jnp.linalg.eigh(0.5 * (h + h.T))
-        shift = jnp.maximum(0.0, 1e-8 * jnp.max(jnp.abs(evals)) - jnp.min(evals))
-        step = -evecs @ ((evecs.T @ g) / (evals + shift))
+        # Saddle-free Newton: |eigenvalues| (floored) keep the step a descent direction
+        # where the Hessian is indefinite; at a proper minimum it is the Newton step.
+        curv = jnp.maximum(jnp.abs(evals), 1e-6 * jnp.max(jnp.abs(evals)))
+        step = -evecs @ ((evecs.T @ g) / curv)
         trial = x[None, :] + alphas[:, None] * step[None, :]
         ft = jax.vmap(f)(trial)
         j = jnp.argmin(ft)

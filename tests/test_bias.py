@@ -124,3 +124,54 @@ def test_six_parameter_terms_and_errors():
         noise_bias(galaxy_model, {"e": jnp.array([0.2, 0.0])}, **kw)
     with pytest.raises(ShapesValueError, match="method"):
         noise_bias(galaxy_model, {"e": jnp.array([0.2, 0.0])}, noise_sigma=0.05, flux=FLUX, method="mc")
+
+
+def _square2d(image=None, noise_sigma=1.0, shape=(1, 4)):
+    """The square toy on a (1, n) 'image', so fit_map can fit it."""
+    beta = numpyro.sample("beta", dist.Uniform(0.01, 10.0))
+    numpyro.sample("image", dist.Normal(jnp.full(shape, beta**2), noise_sigma).to_event(2), obs=image)
+
+
+def test_correct_on_fits_and_monte_carlo_bias_removal():
+    from numpyro_shapes.bias import correct
+    from numpyro_shapes.fit import fit_map
+
+    beta, sigma, n = 1.0, 0.2, 4
+    s = sigma / np.sqrt(n)
+    rng = np.random.default_rng(1)
+    y = beta**2 + sigma * rng.standard_normal((64, 1, n))
+    fit = fit_map(_square2d, jnp.asarray(y), noise_sigma=sigma, n_starts=1, shape=(1, n))
+    assert np.all(np.asarray(fit.converged))
+    np.testing.assert_allclose(fit.params["beta"], np.sqrt(y.mean(axis=(1, 2))), rtol=1e-9)  # MLE sqrt(ybar)
+    cor = correct(fit)
+    b_expect = -(s**2) / (8 * np.asarray(fit.params["beta"]) ** 3)
+    np.testing.assert_allclose(cor.noise[:, 0], b_expect, rtol=1e-9)
+    np.testing.assert_allclose(cor.estimate[:, 0], np.asarray(fit.params["beta"]) - b_expect, rtol=1e-12)
+    with pytest.raises(ShapesValueError, match="order"):
+        correct(fit, order=2)
+
+    # Monte Carlo (1e6 draws of the exact MLE) in units of its own standard error:
+    # the raw MLE is biased (> 10 SE); the first-order corrected one is not (< 4 SE).
+    m = 1_000_000
+    ybar = beta**2 + 0.1 * rng.standard_normal(m)
+    b_hat = np.sqrt(ybar)
+    terms = jax.jit(jax.vmap(lambda b: noise_bias(_square, {"beta": b}, noise_sigma=0.1 * np.sqrt(n), n=n).first_order[0]))
+    corrected = b_hat - np.asarray(terms(jnp.asarray(b_hat)))
+    se = b_hat.std() / np.sqrt(m)
+    assert abs(b_hat.mean() - beta) > 10 * se
+    assert abs(corrected.mean() - beta) < 4 * se
+
+
+def test_correct_flags_failed_fits(key):
+    from numpyro_shapes import sims
+    from numpyro_shapes.bias import correct
+    from numpyro_shapes.fit import fit_map
+
+    st = sims.noisy_stamps(key, jnp.tile(jnp.array([0.3, 0.0]), (3, 1)), snr=30.0)
+    img = st.image.at[1, 2, 2].set(jnp.nan)
+    fit = fit_map(galaxy_model, img, noise_sigma=st.noise_sigma, flux=FLUX, prior=EllipticityPrior(0.3), n_starts=1, nan_policy="flag")
+    cor = correct(fit)
+    assert list(np.asarray(cor.valid)) == [True, False, True]
+    assert np.all(np.isnan(np.asarray(cor.estimate[1])))
+    direct = noise_bias(galaxy_model, {"e": fit.params["e"][0]}, noise_sigma=st.noise_sigma, flux=FLUX, prior=EllipticityPrior(0.3))
+    np.testing.assert_allclose(cor.estimate[0], fit.flat[0] - direct.total, rtol=1e-10)

@@ -31,3 +31,12 @@ def test_fit_catalogue_runs():
         assert np.all(np.asarray(res.converged))
         # at S/N 30 every fit lies within 0.3 of the truth (posterior sd ~ 0.05)
         assert np.all(np.abs(np.asarray(res.params["e"]) - np.asarray(out["truth"])) < 0.3)
+
+
+def test_bias_correction_runs():
+    out = _load("bias_correction").main(n=3, snr=30.0)
+    cor, t = out["corrected"], out["at_truth"]
+    assert cor.estimate.shape == (3, 2) and np.all(np.asarray(cor.valid))
+    # the MAP's prior pulls e1 = 0.3 towards 0: the prior term at the truth is negative in e1
+    assert float(t.prior[0]) < 0
+    np.testing.assert_allclose(cor.estimate, cor.raw - cor.noise - cor.prior, rtol=1e-12)
