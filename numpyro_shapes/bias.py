@@ -46,6 +46,7 @@ from jax.flatten_util import ravel_pytree
 from numpyro import handlers
 
 from .errors import ShapesValueError, require_x64
+from .fit import MapFit
 
 __all__ = ["BiasTerms", "Corrected", "noise_bias", "correct", "observation_site", "first_order_gaussian"]
 
@@ -219,7 +220,7 @@ class Corrected(NamedTuple):
     names: tuple
 
 
-def correct(fit, order: int = 1) -> Corrected:
+def correct(fit: MapFit, order: int = 1) -> Corrected:
     r"""The paper's post-processing transform, per galaxy: $\hat\beta^{(1)} = \hat\beta - b^{(1)}(\hat\beta)$.
 
     The bias terms are evaluated at the estimate itself (the MLE/MAP as a proxy for the truth),

@@ -221,19 +221,9 @@ def moments_ellipticity(image: jax.Array, *, max_abs: float = 0.9) -> jax.Array:
     $Q_{ij} = \sum_p I^+_p (x_i - \bar x_i)(x_j - \bar x_j) / \sum_p I^+_p - \delta_{ij}/12$
     (the $1/12$ removes the pixel window's variance), then
     $e = (Q_{xx} - Q_{yy},\, 2Q_{xy}) / (Q_{xx} + Q_{yy})$, clipped to ``|e| <= max_abs``.
-    Pure ``jnp``; NaN-free for any finite stamp.
+    Pure ``jnp``; NaN-free for any finite stamp. (The ``e`` of :func:`image_moments`.)
     """
-    ny, nx = image.shape[-2:]
-    y, x = jnp.meshgrid(jnp.arange(ny) + 0.5, jnp.arange(nx) + 0.5, indexing="ij")
-    w = jnp.maximum(image, 0.0)
-    tot = jnp.maximum(jnp.sum(w), 1e-300)
-    mx, my = jnp.sum(w * x) / tot, jnp.sum(w * y) / tot
-    qxx = jnp.maximum(jnp.sum(w * (x - mx) ** 2) / tot - 1.0 / 12.0, 1e-3)
-    qyy = jnp.maximum(jnp.sum(w * (y - my) ** 2) / tot - 1.0 / 12.0, 1e-3)
-    qxy = jnp.sum(w * (x - mx) * (y - my)) / tot
-    e = jnp.stack([qxx - qyy, 2.0 * qxy]) / (qxx + qyy)
-    mod = jnp.linalg.norm(e)
-    return jnp.where(mod > max_abs, e * max_abs / jnp.maximum(mod, 1e-300), e)
+    return image_moments(image, max_abs=max_abs).e
 
 
 # --------------------------------------------------------------------------------------
@@ -270,7 +260,7 @@ def _candidates(sites, image, radii, n_angles: int, pixel_scale: float = 1.0):
     if not e_sites:
         return [base]
     name = e_sites[0]
-    m = moments_ellipticity(image)
+    m = mom.e
     if name == "e":
         t = 2 * np.pi * np.arange(n_angles) / n_angles
         cands = [m, jnp.zeros(2)] + [jnp.array([r * np.cos(a), r * np.sin(a)]) for r in radii for a in t]
