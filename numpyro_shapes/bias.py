@@ -156,7 +156,7 @@ def noise_bias(
         raise ShapesValueError(f"method must be 'gaussian' or 'loglik', got {method!r}")
     model_kwargs = {k: v for k, v in model_kwargs.items() if k != "image"}
     params = {k: jnp.asarray(v, dtype=jnp.float64) for k, v in params.items()}
-    _, _, _, tr = observation_site(model, params, obs_site, **model_kwargs)
+    _, scale, w, tr = observation_site(model, params, obs_site, **model_kwargs)
     latent = _latent_names(tr, obs_site)
     missing = set(latent) - set(params)
     if missing:
@@ -166,7 +166,6 @@ def noise_bias(
     def mean_flat(tf):
         return observation_site(model, unravel(tf), obs_site, **model_kwargs)[0].ravel()
 
-    _, scale, w, _ = observation_site(model, params, obs_site, **model_kwargs)
     weight = (w / scale**2).ravel()
 
     def log_prior(tf):
