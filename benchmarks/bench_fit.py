@@ -1,12 +1,16 @@
-"""Throughput of fit_map against GalSim's adaptive moments on the same stamps.
+"""Throughput of fit_map (and the bias correction) against GalSim's adaptive moments.
 
 Paper setup (10x10, r = 1.2, I0 = 1, e = (0.3, 0)) at S/N 20. Times, after compilation:
-  * fit_map, 2 free parameters (e), MLE (3 starts) and MAP (1 start);
-  * fit_map, 6 free parameters (e, size, flux, centroid), MAP (1 start);
-  * galsim.hsm.FindAdaptiveMom on every stamp (the peer, same run, same machine).
-Prints galaxies/s, the ratio to hsm, compile time, failure counts and peak memory.
+  * galsim.hsm.FindAdaptiveMom on every stamp (the peer, same run, same machine);
+  * fit_map method="fast" and "robust": 2 free parameters (e), MLE and MAP; 6 free
+    parameters (e, size, flux, centroid), MAP;
+  * bias.correct (first order) on the 2-free MAP fits, alone and fit + correction;
+  * optionally (--stream N) N stamps simulated and fitted chunk by chunk, printing the
+    resident memory after each chunk (bounded: it must not grow with N).
+Prints galaxies/s, the ratio to hsm, compile time and failure counts.
 
     python benchmarks/bench_fit.py --n 10000
+    python benchmarks/bench_fit.py --n 2000 --cases fast --stream 200000
 """
 
 from __future__ import annotations
@@ -50,12 +54,48 @@ def _time_fit(images, sigma, batch_size, **kw):
     return time.perf_counter() - t, compile_s, res
 
 
+def _rss_mib() -> float:
+    """Current resident set size (Linux /proc; falls back to the peak)."""
+    try:
+        with open("/proc/self/status") as fh:
+            for line in fh:
+                if line.startswith("VmRSS:"):
+                    return int(line.split()[1]) / 1024
+    except OSError:
+        pass
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+
+
+def _stream(n_total: int, chunk: int, snr: float, flux: float, seed: int) -> None:
+    """Simulate and fit ``n_total`` stamps chunk by chunk; only per-chunk summaries are kept."""
+    e = jnp.array([0.3, 0.0])
+    key = jax.random.PRNGKey(seed + 1)
+    done, failed, sum_e, t0 = 0, 0, 0.0, time.perf_counter()
+    rss = []
+    while done < n_total:
+        key, sub = jax.random.split(key)
+        m = min(chunk, n_total - done)
+        st = ns.sims.noisy_stamps(sub, jnp.tile(e, (chunk, 1)), snr=snr)
+        res = fit_map(ns.galaxy_model, st.image, noise_sigma=st.noise_sigma, flux=flux, method="fast", batch_size=chunk)
+        ok = np.asarray(res.converged)[:m]
+        failed += int(np.sum(~ok))
+        sum_e += float(np.sum(np.asarray(res.flat)[:m][ok, 0]))
+        done += m
+        rss.append(_rss_mib())
+        if len(rss) in (1, 2, 5, 10, 20, 50, 100, 200) or done >= n_total:
+            print(f"  streamed {done:9d} stamps: {done / (time.perf_counter() - t0):8.1f} gal/s, RSS {rss[-1]:7.0f} MiB, "
+                  f"failed {failed}, mean e1 {sum_e / max(done - failed, 1):.5f}", flush=True)
+    print(f"  RSS after first chunk {rss[0]:.0f} MiB, after last {rss[-1]:.0f} MiB (max {max(rss):.0f})")
+
+
 def main(argv=None) -> dict:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--n", type=int, default=10000, help="stamps (default 10000)")
     ap.add_argument("--snr", type=float, default=20.0)
     ap.add_argument("--batch-size", type=int, default=1024)
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--cases", default="all", choices=["all", "fast", "robust"], help="which fit methods to time")
+    ap.add_argument("--stream", type=int, default=0, help="also stream this many stamps through method='fast' in chunks")
     args = ap.parse_args(argv)
 
     e = jnp.array([0.3, 0.0])
@@ -73,22 +113,49 @@ def main(argv=None) -> dict:
 
     six = dict(
         prior=ns.EllipticityPrior(0.3), size=dist.LogNormal(jnp.log(1.2), 0.5),
-        flux=dist.Normal(flux, 10 * flux), centroid=dist.Normal(jnp.zeros(2), 2.0).to_event(1), n_starts=1,
+        flux=dist.Normal(flux, 10 * flux), centroid=dist.Normal(jnp.zeros(2), 2.0).to_event(1),
     )
-    cases = {
-        "fit_map 2-free MLE (3 starts)": dict(flux=flux),
-        "fit_map 2-free MAP (1 start)": dict(flux=flux, prior=ns.EllipticityPrior(0.3), n_starts=1),
-        "fit_map 6-free MAP (1 start)": six,
-    }
+    cases = {}
+    if args.cases in ("all", "fast"):
+        cases.update({
+            "fast 2-free MLE": dict(flux=flux, method="fast"),
+            "fast 2-free MAP": dict(flux=flux, prior=ns.EllipticityPrior(0.3), method="fast"),
+            "fast 6-free MAP": dict(six, method="fast"),
+        })
+    if args.cases in ("all", "robust"):
+        cases.update({
+            "robust 2-free MLE (3 starts)": dict(flux=flux),
+            "robust 2-free MAP (1 start)": dict(flux=flux, prior=ns.EllipticityPrior(0.3), n_starts=1),
+            "robust 6-free MAP (1 start)": dict(six, n_starts=1),
+        })
     out = {"hsm_rate": rate_hsm, "hsm_failures": int(hsm_fail)}
+    map_fit = None
     for name, kw in cases.items():
         t, comp, res = _time_fit(images, sigma, args.batch_size, **kw)
         rate = args.n / t
         c = res.status_counts()
         bad = args.n - c["CONVERGED"]
         print(f"{name:28s}: {rate:10.1f} gal/s   ratio to hsm {rate / rate_hsm:7.4f}   compile {comp:6.1f} s   "
-              f"not converged {bad} {dict((k, v) for k, v in c.items() if v and k != 'CONVERGED')}")
-        out[name] = {"rate": rate, "ratio": rate / rate_hsm, "compile_s": comp, "status": c}
+              f"not converged {bad} {dict((k, v) for k, v in c.items() if v and k != 'CONVERGED')}", flush=True)
+        out[name] = {"rate": rate, "ratio": rate / rate_hsm, "compile_s": comp, "status": c, "seconds": t}
+        if name.endswith("2-free MAP") or name.startswith("robust 2-free MAP"):
+            map_fit = (name, t, res) if map_fit is None else map_fit
+    if map_fit is not None:
+        name, t_fit, res = map_fit
+        t = time.perf_counter()
+        jax.block_until_ready(ns.bias.correct(res).estimate)  # compile + run
+        t_first = time.perf_counter() - t
+        t = time.perf_counter()
+        jax.block_until_ready(ns.bias.correct(res).estimate)
+        t_corr = time.perf_counter() - t
+        rate_c = args.n / t_corr
+        rate_fc = args.n / (t_fit + t_corr)
+        print(f"{'correct(order=1)':28s}: {rate_c:10.1f} gal/s   (first call incl. compile {t_first:.1f} s)")
+        print(f"{name + ' + correct':28s}: {rate_fc:10.1f} gal/s   ratio to hsm {rate_fc / rate_hsm:7.4f}")
+        out["correct"] = {"rate": rate_c, "fit_plus_correct_rate": rate_fc, "ratio": rate_fc / rate_hsm}
+    if args.stream:
+        print(f"streaming {args.stream} stamps in chunks of {args.batch_size} (method='fast', 2-free MLE):")
+        _stream(args.stream, args.batch_size, args.snr, flux, args.seed)
     rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     print(f"peak RSS {rss:.0f} MiB (chunks of {args.batch_size}: memory does not grow with --n beyond the stamps)")
     out["peak_rss_mib"] = rss

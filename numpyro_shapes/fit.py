@@ -57,6 +57,7 @@ __all__ = [
     "image_moments",
     "Moments",
     "ELLIPTICITY_SITES",
+    "gaussian_observation",
 ]
 
 #: Latent site names treated as ellipticity (get extra starts and the boundary check).
@@ -351,23 +352,8 @@ def _fit_one(image, noise_sigma, *, model, kwargs, key, radii, n_angles, n_start
         g = jax.grad(logp_flat)(theta_flat)
         h = -jax.hessian(logp_flat)(theta_flat)
         h = 0.5 * (h + h.T)
-        pd = jnp.min(jnp.linalg.eigvalsh(h)) > 0
-        dec = g @ jnp.linalg.solve(h, g)
-        finite = jnp.isfinite(lp) & jnp.all(jnp.isfinite(theta_flat)) & jnp.all(jnp.isfinite(g)) & jnp.all(jnp.isfinite(h))
-        on_edge = jnp.array(False)
-        for k in names:
-            if k in ELLIPTICITY_SITES:
-                on_edge = on_edge | (jnp.linalg.norm(jnp.atleast_1d(theta[k])) > 1.0 - boundary)
-        status = jnp.where(
-            ~finite,
-            FitStatus.NON_FINITE,
-            jnp.where(
-                on_edge,
-                FitStatus.ON_BOUNDARY,
-                jnp.where(~pd, FitStatus.NOT_A_MAXIMUM, jnp.where(dec < tol, FitStatus.CONVERGED, FitStatus.MAX_ITERATIONS)),
-            ),
-        ).astype(jnp.int32)
-        return theta_flat, lp, jnp.linalg.norm(g), dec, h, status
+        status, gn, dec = _status(theta, names, lp, g, h, tol, boundary)
+        return theta_flat, lp, gn, dec, h, status
 
     xs, n_iters, flats, lps, gns, decs, hs, statuses = jax.vmap(polish)(xs)
     # The winner: the highest log density (the global mode, even when it is a boundary
@@ -395,6 +381,187 @@ def _fit_one(image, noise_sigma, *, model, kwargs, key, radii, n_angles, n_start
     return theta, flats[w], lps[w], gns[w], decs[w], hs[w], n_iters[w], order[w].astype(jnp.int32), status
 
 
+# --------------------------------------------------------------------------------------
+# fast path: Levenberg–Marquardt on the Gaussian likelihood, fixed iteration count
+# --------------------------------------------------------------------------------------
+
+
+def _unwrap_normal(fn):
+    """``(loc, scale, mask)`` of a Normal under ``Independent``/``Masked``/``expand`` wrappers, or raise."""
+    mask, shape = None, None
+    while True:
+        if isinstance(fn, numpyro.distributions.Independent):
+            fn = fn.base_dist
+        elif isinstance(fn, numpyro.distributions.ExpandedDistribution):
+            shape = fn.batch_shape if shape is None else shape
+            fn = fn.base_dist
+        elif isinstance(fn, numpyro.distributions.MaskedDistribution):
+            m = fn._mask
+            mask = m if mask is None else (mask & m)
+            fn = fn.base_dist
+        elif isinstance(fn, numpyro.distributions.Normal):
+            shape = jnp.shape(fn.loc) if shape is None else shape
+            return jnp.broadcast_to(fn.loc, shape), jnp.broadcast_to(fn.scale, shape), mask
+        else:
+            raise ShapesValueError(f"the observation site must be a Normal (optionally masked / to_event); got {type(fn).__name__}")
+
+
+def gaussian_observation(model: Callable, params: dict, obs_site: str = "image", **model_kwargs: Any) -> tuple:
+    """Mean, sigma and mask weights of a model's Gaussian observation site at ``params``.
+
+    Runs ``model`` under ``handlers.substitute(data=params)`` + ``trace`` and unwraps the
+    site's ``Normal`` (through ``mask`` / ``to_event``).
+
+    Returns:
+        tuple: ``(loc, scale, weight, trace)`` -- the site's mean and standard deviation
+        (broadcast to the site's shape), 1/0 mask weights, and the full trace.
+
+    Raises:
+        ShapesValueError: no such site, or it is not Gaussian.
+    """
+    tr = handlers.trace(handlers.seed(handlers.substitute(model, data=params), jax.random.PRNGKey(0))).get_trace(**model_kwargs)
+    if obs_site not in tr:
+        raise ShapesValueError(f"model has no site {obs_site!r}; sites: {sorted(tr)}")
+    loc, scale, mask = _unwrap_normal(tr[obs_site]["fn"])
+    w = jnp.ones(jnp.shape(loc)) if mask is None else jnp.broadcast_to(jnp.asarray(mask, float), jnp.shape(loc))
+    return loc, scale, w, tr
+
+
+#: Relative slack in the step acceptance test of the fast path: within the quadratic region
+#: of the mode a Newton step changes f by less than its rounding error.
+_F_SLACK = 1e-13
+
+
+def _fit_one_fast(image, noise_sigma, *, model, kwargs, key, iterations, tol, boundary, exact_steps=1):
+    r"""One galaxy: Levenberg–Marquardt (Gauss–Newton), then exact Newton steps.
+
+    Objective $f(x) = \tfrac12\sum_p w_p\,[d_p - \mu_p(T(x))]^2 - \log p(T(x))$ with
+    $w_p = m_p/\sigma_p^2$ (the negative log posterior up to a constant, no Jacobian of $T$).
+    Each step linearises once in forward mode (``jacfwd``: $k$ tangents through the renderer):
+    $\nabla f = -J^\top W r - \nabla\log p$ and, for the first ``iterations - exact_steps``
+    steps, the Gauss–Newton curvature $H = J^\top W J - \nabla^2\log p$; the last
+    ``exact_steps`` use the exact Hessian, $H - \sum_p w_p r_p\,\partial^2\mu_p$ (nested
+    ``jacfwd``), made positive by taking |eigenvalues|. The step
+    $\delta = -(H + \lambda\,\mathrm{diag} H)^{-1}\nabla f$ is kept if $f$ decreased (judged
+    on the next step's primal, so each step costs one linearisation) and $\lambda$ shrinks or
+    grows tenfold. Fixed length (``lax.scan``): no data-dependent loops under ``vmap``.
+    """
+    sites = _latent_sites(model, kwargs, image, noise_sigma, key)
+    names = tuple(sorted(sites))
+    transforms = {k: biject_to(sites[k]["fn"].support) for k in names}
+    model_kw = dict(image=image, noise_sigma=noise_sigma, **kwargs)
+    cands = _candidates(sites, image, (), 0, float(kwargs.get("pixel_scale", 1.0)))
+    x_cands = jnp.stack([ravel_pytree({k: transforms[k].inv(c[k]) for k in names})[0] for c in cands])
+    _, unravel_x = ravel_pytree({k: transforms[k].inv(cands[0][k]) for k in names})
+    _, unravel_t = ravel_pytree({k: cands[0][k] for k in names})
+    d = image.ravel()
+
+    def constrain(xf):
+        x = unravel_x(xf)
+        return {k: transforms[k](x[k]) for k in names}
+
+    def observe(theta):
+        loc, scale, w, _ = gaussian_observation(model, theta, "image", **model_kw)
+        return loc.ravel(), (w / scale**2).ravel()
+
+    weight = observe(constrain(x_cands[0]))[1]  # fixed scale (checked by fit_map)
+
+    def log_prior(theta):
+        tr = handlers.trace(handlers.seed(handlers.substitute(model, data=theta), key)).get_trace(**model_kw)
+        return sum(jnp.sum(tr[k]["fn"].log_prob(tr[k]["value"])) for k in names)
+
+    def terms(mean_fn, lp_fn, z, exact: bool):
+        """f, ∇f and curvature at z for mean μ(z) and log prior lp(z) (any parametrisation)."""
+        def mu_aux(t):
+            m = mean_fn(t)
+            return m, m
+
+        if exact:
+            def jac_aux(t):
+                jac, m = jax.jacfwd(mu_aux, has_aux=True)(t)
+                return jac, (jac, m)
+
+            hmu, (jac, m) = jax.jacfwd(jac_aux, has_aux=True)(z)
+        else:
+            jac, m = jax.jacfwd(mu_aux, has_aux=True)(z)
+        r = d - m
+        f = 0.5 * jnp.sum(weight * r * r) - lp_fn(z)
+        g = -jac.T @ (weight * r) - jax.grad(lp_fn)(z)
+        h = jac.T @ (weight[:, None] * jac) - jax.hessian(lp_fn)(z)
+        if exact:
+            h = h - jnp.einsum("p,pjk->jk", weight * r, hmu)
+        return jnp.where(jnp.isfinite(f), f, jnp.inf), g, 0.5 * (h + h.T)
+
+    mean_x = lambda xf: observe(constrain(xf))[0]  # noqa: E731
+    lp_x = lambda xf: log_prior(constrain(xf))  # noqa: E731
+
+    # starts: the moments estimate and the round galaxy; keep the better.
+    f0 = jax.vmap(lambda xf: 0.5 * jnp.sum(weight * (d - mean_x(xf)) ** 2) - lp_x(xf))(x_cands)
+    best = jnp.argmin(jnp.where(jnp.isfinite(f0), f0, jnp.inf))
+    x_start = x_cands[best]
+    k = x_start.shape[0]
+    eye = jnp.eye(k)
+
+    def make_step(exact: bool):
+        def step(carry, _):
+            x_acc, f_acc, g, h, lam, x_try = carry
+            f_t, g_t, h_t = terms(mean_x, lp_x, x_try, exact)
+            accept = f_t <= f_acc + _F_SLACK * jnp.maximum(1.0, jnp.abs(f_acc))  # rounding, not progress
+            x_acc, f_acc, g, h = (jnp.where(accept, a, b) for a, b in ((x_try, x_acc), (f_t, f_acc), (g_t, g), (h_t, h)))
+            lam = jnp.clip(jnp.where(accept, lam * 0.1, lam * 10.0), 1e-12, 1e12)
+            evals, evecs = jnp.linalg.eigh(h)
+            curv = jnp.maximum(jnp.abs(evals), 1e-12 * jnp.max(jnp.abs(evals)))
+            hp = (evecs * curv) @ evecs.T
+            delta = -jnp.linalg.solve(hp + lam * jnp.diag(jnp.diag(hp)), g)
+            x_new = jnp.where(jnp.all(jnp.isfinite(delta)), x_acc + delta, x_acc)
+            return (x_acc, f_acc, g, h, lam, x_new), None
+        return step
+
+    carry = (x_start, jnp.inf, jnp.zeros(k), eye, jnp.asarray(1e-3), x_start)
+    n_gn = max(iterations - exact_steps, 0)
+    if n_gn:
+        carry, _ = jax.lax.scan(make_step(False), carry, None, length=n_gn)
+    if exact_steps:
+        carry, _ = jax.lax.scan(make_step(True), carry, None, length=exact_steps)
+    x_acc, f_acc, _, _, _, x_try = carry
+    # The last proposed step is not yet judged: diagnose both end points in the model's
+    # parameters and keep the better (exact Hessian for the status and the result).
+    mean_t = lambda tf: observe(unravel_t(tf))[0]  # noqa: E731
+    lp_t = lambda tf: log_prior(unravel_t(tf))  # noqa: E731
+    t_acc = ravel_pytree(constrain(x_acc))[0]
+    t_try = ravel_pytree(constrain(x_try))[0]
+    f_t = 0.5 * jnp.sum(weight * (d - mean_t(t_try)) ** 2) - lp_t(t_try)
+    use_try = jnp.isfinite(f_t) & (f_t <= f_acc + _F_SLACK * jnp.maximum(1.0, jnp.abs(f_acc)))
+    theta_flat = jnp.where(use_try, t_try, t_acc)
+    f, g, h = terms(mean_t, lp_t, theta_flat, True)
+    theta = unravel_t(theta_flat)
+    status, gn, dec = _status(theta, names, -f, -g, h, tol, boundary)
+    lp = log_density(model, (), model_kw, theta)[0]
+    return theta, theta_flat, lp, gn, dec, h, jnp.int32(iterations), best.astype(jnp.int32), status
+
+
+def _status(theta, names, lp, g, h, tol, boundary):
+    """FitStatus code, gradient norm and Newton decrement at a candidate mode."""
+    theta_flat, _ = ravel_pytree(theta)
+    pd = jnp.min(jnp.linalg.eigvalsh(h)) > 0
+    dec = g @ jnp.linalg.solve(h, g)
+    finite = jnp.isfinite(lp) & jnp.all(jnp.isfinite(theta_flat)) & jnp.all(jnp.isfinite(g)) & jnp.all(jnp.isfinite(h))
+    on_edge = jnp.array(False)
+    for k in names:
+        if k in ELLIPTICITY_SITES:
+            on_edge = on_edge | (jnp.linalg.norm(jnp.atleast_1d(theta[k])) > 1.0 - boundary)
+    status = jnp.where(
+        ~finite,
+        FitStatus.NON_FINITE,
+        jnp.where(
+            on_edge,
+            FitStatus.ON_BOUNDARY,
+            jnp.where(~pd, FitStatus.NOT_A_MAXIMUM, jnp.where(dec < tol, FitStatus.CONVERGED, FitStatus.MAX_ITERATIONS)),
+        ),
+    ).astype(jnp.int32)
+    return status, jnp.linalg.norm(g), dec
+
+
 def _freeze(obj: Any) -> Any:
     """A hashable fingerprint of model arguments (values, not identities, where possible)."""
     if obj is None or isinstance(obj, (str, bool, int, float, complex)):
@@ -420,11 +587,11 @@ _RUNNERS: dict = {}
 _MAX_RUNNERS = 32
 
 
-def _runner(model, kwargs, settings: dict, per_gal: bool):
+def _runner(model, kwargs, settings: dict, per_gal: bool, method: str = "robust"):
     """A jitted, vmapped single-galaxy fit, cached on the model and the values of its arguments."""
-    key = (id(model), _freeze(kwargs), _freeze(settings), per_gal)
+    key = (id(model), _freeze(kwargs), _freeze(settings), per_gal, method)
     if key not in _RUNNERS:
-        one = partial(_fit_one, model=model, kwargs=kwargs, **settings)
+        one = partial(_fit_one if method == "robust" else _fit_one_fast, model=model, kwargs=kwargs, **settings)
         run = jax.jit(jax.vmap(one, in_axes=(0, 0 if per_gal else None)))
         if len(_RUNNERS) >= _MAX_RUNNERS:
             _RUNNERS.pop(next(iter(_RUNNERS)))
@@ -448,13 +615,17 @@ def fit_map(
     n_starts: int = 3,
     maxiter: int = 50,
     gtol: float = 1e-5,
-    newton_steps: int = 6,
+    newton_steps: int | None = None,
     tol: float = 1e-16,
     boundary: float = 1e-3,
     edge_radii: tuple[float, ...] = (0.99, 0.995, 0.999),
     batch_size: int = 4096,
     key: jax.Array | None = None,
     nan_policy: str = "raise",
+    method: str = "robust",
+    iterations: int | None = None,
+    exact_steps: int = 3,
+    fallback: bool = True,
     **model_kwargs: Any,
 ) -> MapFit:
     r"""Mode of the posterior (or likelihood) of ``model`` for one stamp or a batch.
@@ -471,7 +642,8 @@ def fit_map(
             evaluated at every candidate: the moments estimate, ``e = 0`` and the grid).
         maxiter: BFGS iteration limit per start.
         gtol: BFGS gradient tolerance (the basin only; Newton steps give the precision).
-        newton_steps: Newton polishing steps after BFGS.
+        newton_steps: Newton polishing steps after BFGS (default 6 for up to two free
+            parameters, else 12).
         tol: convergence threshold on the Newton decrement ``λ²`` (posterior-width units).
         boundary: a fit with ``1 - |e| < boundary`` is flagged ``ON_BOUNDARY``.
         edge_radii: ellipticity moduli probed (16 angles each) after the fit: if the density
@@ -482,6 +654,17 @@ def fit_map(
         nan_policy: ``"raise"`` (default) rejects NaN/inf pixels with a typed error;
             ``"flag"`` fits every stamp and flags those galaxies ``NON_FINITE``, leaving the
             rest of the batch untouched.
+        method: ``"robust"`` (default): the candidate grid, NumPyro BFGS from the best
+            ``n_starts``, Newton polish and the edge probe, for any model. ``"fast"``: for a
+            Gaussian observation site with a fixed noise scale only: two starts (moments,
+            round), ``iterations`` Levenberg–Marquardt steps on forward-mode Jacobians (the
+            last ``exact_steps`` with the exact Hessian) and the same diagnosis (no grid, no
+            edge probe); about ten times faster, meant for large catalogues at S/N ≳ 15.
+        iterations: steps of ``method="fast"`` (default 8 for up to two free parameters,
+            else 16), the last ``exact_steps`` of them with the exact Hessian.
+        exact_steps: exact-Hessian (Newton) steps at the end of ``method="fast"``.
+        fallback: with ``method="fast"``, refit every galaxy that did not converge with
+            ``method="robust"`` (so the flags are the robust path's).
         **model_kwargs: fixed arguments of ``model`` (``flux=``, ``prior=``, ``free=``, ...).
 
     Returns:
@@ -492,6 +675,10 @@ def fit_map(
         ShapesValueError / ShapesShapeError: bad images or ``noise_sigma``.
     """
     require_x64("fit_map")
+    if method not in ("robust", "fast"):
+        raise ShapesValueError(f"method must be 'robust' or 'fast', got {method!r}")
+    if iterations is not None and (int(iterations) < 1 or not 0 <= int(exact_steps) <= int(iterations)):
+        raise ShapesValueError(f"need iterations >= 1 and 0 <= exact_steps <= iterations, got {iterations!r}, {exact_steps!r}")
     if nan_policy not in ("raise", "flag"):
         raise ShapesValueError(f"nan_policy must be 'raise' or 'flag', got {nan_policy!r}")
     if nan_policy == "raise":
@@ -522,16 +709,44 @@ def fit_map(
 
     sig0 = sig[0] if per_gal else sig
     spec = _spec_of(model, model_kwargs, images[0], sig0, key)
+    few = len(spec.flat_names) <= 2
+    if iterations is None:
+        iterations = max(8 if few else 16, int(exact_steps))
+    if newton_steps is None:
+        newton_steps = 6 if few else 12
     settings = dict(
         key=key, radii=tuple(float(r) for r in radii), n_angles=int(n_angles), n_starts=int(n_starts),
         maxiter=int(maxiter), gtol=float(gtol), newton_steps=int(newton_steps), tol=float(tol),
         boundary=float(boundary), edge_radii=tuple(float(r) for r in edge_radii),
     )
-    run = _runner(model, model_kwargs, settings, per_gal)
+    if method == "fast":
+        _check_fixed_scale(model, model_kwargs, images[0], sig0, key)
+        fast = dict(key=key, iterations=int(iterations), tol=float(tol), boundary=float(boundary), exact_steps=int(exact_steps))
+        out = _run_chunks(_runner(model, model_kwargs, fast, per_gal, "fast"), images, sig, per_gal, int(batch_size))
+        redo = np.flatnonzero(np.asarray(out[-1]) != FitStatus.CONVERGED)
+        if fallback and redo.size:
+            sub = sig[redo] if per_gal else sig
+            again = _run_chunks(_runner(model, model_kwargs, settings, per_gal), images[redo], sub, per_gal, int(batch_size))
+            out = jax.tree_util.tree_map(lambda a, b: a.at[redo].set(b), out, again)
+    else:
+        out = _run_chunks(_runner(model, model_kwargs, settings, per_gal), images, sig, per_gal, int(batch_size))
+    theta, flat, lp, gn, dec, h, nit, best, status = out
+    noise_out = sig if per_gal else jnp.broadcast_to(sig, (n,) + sig.shape)
+    return MapFit(theta, flat, lp, gn, dec, h, nit, best, status, noise_out, spec)
 
-    chunks = []
-    bs = min(int(batch_size), n)
-    for start in range(0, n, bs):
+
+def _run_chunks(run, images, sig, per_gal: bool, batch_size: int):
+    """Apply a compiled runner chunk by chunk (padding the last chunk to reuse it).
+
+    Chunks are dispatched from two threads so both CPU cores work (XLA's CPU backend keeps
+    one elementwise kernel on about one core); peak memory stays bounded by two chunks.
+    """
+    from concurrent.futures import ThreadPoolExecutor
+
+    n, ny, nx = images.shape
+    bs = min(batch_size, n)
+
+    def chunk(start):
         img = images[start : start + bs]
         m = img.shape[0]
         if m < bs:  # pad so every chunk reuses one compilation
@@ -539,8 +754,26 @@ def fit_map(
         s = sig[start : start + bs] if per_gal else sig
         if per_gal and m < bs:
             s = jnp.concatenate([s, jnp.broadcast_to(s[-1:], (bs - m,) + s.shape[1:])])
-        out = run(img, s)
-        chunks.append(jax.tree_util.tree_map(lambda a: a[:m], out))
-    theta, flat, lp, gn, dec, h, nit, best, status = jax.tree_util.tree_map(lambda *a: jnp.concatenate(a), *chunks)
-    noise_out = sig if per_gal else jnp.broadcast_to(sig, (n,) + sig.shape)
-    return MapFit(theta, flat, lp, gn, dec, h, nit, best, status, noise_out, spec)
+        out = jax.block_until_ready(run(img, s))
+        return jax.tree_util.tree_map(lambda a: np.asarray(a[:m]), out)
+
+    starts = list(range(0, n, bs))
+    if len(starts) == 1:
+        chunks = [chunk(0)]
+    else:
+        with ThreadPoolExecutor(max_workers=2) as pool:
+            chunks = list(pool.map(chunk, starts))
+    return jax.tree_util.tree_map(lambda *a: jnp.asarray(np.concatenate(a)), *chunks)
+
+
+def _check_fixed_scale(model, kwargs, image, noise_sigma, key) -> None:
+    """``method="fast"`` needs a Gaussian observation whose sigma does not depend on the latents."""
+    sites = _latent_sites(model, kwargs, image, noise_sigma, key)
+    theta0 = {k: v["value"] for k, v in sites.items()}
+    flat0, unravel = ravel_pytree(theta0)
+
+    def scale(tf):
+        return gaussian_observation(model, unravel(tf), "image", image=image, noise_sigma=noise_sigma, **kwargs)[1]
+
+    if np.any(np.asarray(jax.jacfwd(scale)(flat0)) != 0):
+        raise ShapesValueError("method='fast' needs the observation site's sigma to be fixed (it depends on a latent site); use method='robust'")

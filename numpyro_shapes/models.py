@@ -270,4 +270,4 @@ def _default_quad_order(size, psf_sigma, pixel_scale) -> int:
         return DEFAULT_QUAD_ORDER
     worst = np.array([[0.95, 0.0], [0.0, 0.95], [0.95 / np.sqrt(2.0), 0.95 / np.sqrt(2.0)]])
     sizes = np.broadcast_to(np.min(np.asarray(size, float)), (3,))
-    return max(DEFAULT_QUAD_ORDER, quad_order_for(worst, sizes, psf_sigma=psf_sigma, pixel_scale=pixel_scale))
+    return quad_order_for(worst, sizes, psf_sigma=psf_sigma, pixel_scale=pixel_scale)

@@ -160,6 +160,21 @@ def test_no_failures_at_nu10_and_nu20():
             assert failed == 0, counts
             if prior is not None or nu >= 20:
                 assert counts["CONVERGED"] == n, counts
+            if nu >= 20:
+                _assert_fast_path_matches(res, st.image, st.noise_sigma, flux=FLUX, prior=prior, batch_size=100)
+
+
+def _assert_fast_path_matches(robust, images, noise_sigma, atol=1e-8, **kw):
+    """method="fast" without its fallback converges on (almost) every stamp, at the robust
+    path's mode (to atol), density and Hessian, with the decrement under tolerance."""
+    fast = fit_map(galaxy_model, images, noise_sigma=noise_sigma, method="fast", fallback=False, **kw)
+    n = robust.flat.shape[0]
+    both = np.asarray(fast.converged & robust.converged)
+    assert both.sum() >= n - max(1, n // 50), fast.status_counts()
+    np.testing.assert_allclose(np.asarray(fast.flat)[both], np.asarray(robust.flat)[both], atol=atol)
+    np.testing.assert_allclose(np.asarray(fast.log_density)[both], np.asarray(robust.log_density)[both], rtol=1e-12)
+    np.testing.assert_allclose(np.asarray(fast.hessian)[both], np.asarray(robust.hessian)[both], rtol=1e-6)
+    assert np.all(np.asarray(fast.decrement)[np.asarray(fast.converged)] < 1e-16)
 
 
 @pytest.mark.slow
@@ -193,6 +208,7 @@ def test_six_parameter_fit_pulls_have_unit_variance(key):
     pulls = (np.asarray(res.flat) - truth) / sd
     assert np.all(np.abs(pulls.mean(0)) < 4 / np.sqrt(n)), pulls.mean(0)
     assert np.all(np.abs(pulls.var(0) - 1) < 4 * np.sqrt(2 / n)), pulls.var(0)
+    _assert_fast_path_matches(res, st.image, st.noise_sigma, atol=1e-7, **kw)
 
 
 def test_failing_galaxy_is_flagged_not_propagated(key):
@@ -283,3 +299,44 @@ def test_bad_and_extreme_inputs_give_flags_or_typed_errors(key):
     masked = fit_map(galaxy_model, st.image.at[:, 0, 0].set(1e3), noise_sigma=sigma, mask=mask, **kw)
     plain = fit_map(galaxy_model, st.image, noise_sigma=sigma, mask=mask, **kw)
     np.testing.assert_allclose(masked.flat, plain.flat, atol=1e-12)
+
+
+# --------------------------------------------------------------------------------------
+# method="fast": Levenberg–Marquardt + exact Newton on the Gaussian likelihood
+# --------------------------------------------------------------------------------------
+
+
+def test_fast_path_fallback_refits_the_failures_with_the_robust_path():
+    """nu=10 MLE: stamps the fast path leaves unconverged are refitted robustly, so the
+    statuses with fallback equal the robust path's and no galaxy is lost or reordered."""
+    n = 60
+    st = sims.noisy_stamps(jax.random.PRNGKey(11), jnp.tile(E_REF, (n, 1)), snr=10.0)
+    kw = dict(noise_sigma=st.noise_sigma, flux=FLUX, free="e1", iterations=3, exact_steps=1)
+    bare = fit_map(galaxy_model, st.image, method="fast", fallback=False, **kw)
+    redo = np.flatnonzero(~np.asarray(bare.converged))
+    assert 0 < redo.size < n  # the test exercises the fallback
+    fast = fit_map(galaxy_model, st.image, method="fast", **kw)
+    robust = fit_map(galaxy_model, st.image[redo], **kw)  # the robust path on the failures only
+    for a, b in zip(jax.tree_util.tree_leaves(fast[:-1]), jax.tree_util.tree_leaves(robust[:-1])):
+        np.testing.assert_array_equal(np.asarray(a)[redo], np.asarray(b))
+    keep = np.setdiff1d(np.arange(n), redo)
+    np.testing.assert_array_equal(np.asarray(fast.flat)[keep], np.asarray(bare.flat)[keep])
+
+
+def _latent_scale(image=None, noise_sigma=1.0):
+    s = numpyro.sample("s", dist.LogNormal(0.0, 1.0))
+    numpyro.sample("image", dist.Normal(0.0, s * noise_sigma).expand(jnp.shape(image)).to_event(2), obs=image)
+
+
+def test_fast_path_rejects_what_it_cannot_fit(key):
+    st = sims.noisy_stamps(key, jnp.tile(E_REF, (3, 1)), snr=20.0)
+    with pytest.raises(ShapesValueError, match="sigma to be fixed"):
+        fit_map(_latent_scale, st.image, noise_sigma=1.0, method="fast")
+    with pytest.raises(ShapesValueError, match="method"):
+        fit_map(galaxy_model, st.image, noise_sigma=1.0, flux=FLUX, method="lbfgs")
+    with pytest.raises(ShapesValueError, match="exact_steps"):
+        fit_map(galaxy_model, st.image, noise_sigma=1.0, flux=FLUX, method="fast", iterations=2, exact_steps=3)
+    # a NaN stamp is flagged, its neighbours are not touched
+    res = fit_map(galaxy_model, st.image.at[1].set(jnp.nan), noise_sigma=st.noise_sigma, flux=FLUX,
+                  prior=EllipticityPrior(0.3), method="fast", fallback=False, nan_policy="flag")
+    assert res.status_names() == ["CONVERGED", "NON_FINITE", "CONVERGED"]
