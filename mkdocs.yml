@@ -45,6 +45,7 @@ nav:
   - Home: index.md
   - Conventions: conventions.md
   - Derivations: derivations.md
+  - Shear bias: shear_bias.md
   - API reference:
       - api/index.md
       - api/render.md

@@ -1,4 +1,4 @@
-"""First-order noise-bias correction of MAP shapes (the paper's post-processing transform).
+"""Noise-bias correction of MAP shapes (the paper's post-processing transform), first and second order.
 
 Run: python examples/bias_correction.py [n_galaxies]
 """
@@ -18,6 +18,8 @@ def main(n: int = 8, snr: float = 20.0) -> dict:
     e_true = jnp.array([0.3, 0.0])
     flux = ns.render.flux_from_peak(e_true, 1.2)
     stamps = ns.sims.noisy_stamps(jax.random.PRNGKey(2), jnp.tile(e_true, (n, 1)), snr=snr)
+
+    # 2-D MAP, first-order correction: e_hat - b1(e_hat) - F^-1 grad L_p(e_hat)
     fit = ns.fit_map(ns.galaxy_model, stamps.image, noise_sigma=stamps.noise_sigma, flux=flux,
                      prior=ns.EllipticityPrior(0.3), n_starts=1)
     cor = ns.correct(fit)
@@ -27,7 +29,19 @@ def main(n: int = 8, snr: float = 20.0) -> dict:
     print(f"predicted first-order MAP bias at the truth: noise {at_truth.first_order}, prior {at_truth.prior}")
     print(f"mean raw MAP  {jnp.nanmean(cor.raw, 0)}")
     print(f"mean corrected {jnp.nanmean(cor.estimate, 0)}  ({int(cor.valid.sum())}/{n} valid)")
-    return {"fit": fit, "corrected": cor, "at_truth": at_truth}
+
+    # 1-D e1 MAP (the paper's sections 3-4), second-order transform:
+    # e_hat - b1 - b2 + b1[b1], every term with its prior part, all at e_hat
+    one_d = dict(noise_sigma=stamps.noise_sigma, flux=flux, free="e1", prior=ns.EllipticityPrior1D(0.3))
+    fit_1d = ns.fit_map(ns.galaxy_model, stamps.image, n_starts=1, **one_d)
+    cor2 = ns.bias.correct(fit_1d, order=2)
+    second = ns.bias.second_order_bias(ns.galaxy_model, {"e1": e_true[0]}, **one_d)
+    conv = ns.bias.nu_min(second, ns.sims.snr_for_noise_sigma(stamps.noise_sigma))
+    print(f"1-D e1 MAP at S/N {snr:g}: b1 {float(second.first_total):.3e}, b2 {float(second.second_total):.3e}, "
+          f"b1[b1] {float(second.bias_on_bias_total):.3e} (at the truth)")
+    print(f"  nu_min = {float(conv.equal):.1f} (second order = first order), {float(conv.ten_percent):.1f} (10%)")
+    print(f"  mean raw {float(jnp.nanmean(cor2.raw)):.4f}, second-order corrected {float(jnp.nanmean(cor2.estimate)):.4f}")
+    return {"fit": fit, "corrected": cor, "at_truth": at_truth, "corrected_order2": cor2, "second_at_truth": second, "nu_min": conv}
 
 
 if __name__ == "__main__":

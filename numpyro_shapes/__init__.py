@@ -8,7 +8,16 @@ call ``jax.config.update("jax_enable_x64", True)`` first.
 """
 
 from . import bias, distributions, errors, fit, models, render, shear, sims
-from .bias import correct, noise_bias
+from .bias import (
+    SecondOrderTerms,
+    continuum_galaxy_model,
+    correct,
+    correct_global,
+    global_bias,
+    noise_bias,
+    nu_min,
+    second_order_bias,
+)
 from .distributions import EllipticityPrior, EllipticityPrior1D, UniformDisk, unit_disk
 from .errors import ShapesError, ShapesPrecisionError, ShapesShapeError, ShapesValueError
 from .fit import FitStatus, MapFit, fit_map
@@ -19,7 +28,13 @@ __version__ = "0.1.0"
 __all__ = [
     "bias",
     "noise_bias",
+    "second_order_bias",
+    "SecondOrderTerms",
+    "nu_min",
     "correct",
+    "global_bias",
+    "correct_global",
+    "continuum_galaxy_model",
     "distributions",
     "errors",
     "fit",

@@ -1,4 +1,4 @@
-r"""Analytic noise bias of the MLE/MAP, read off the model itself (first-order slice).
+r"""Analytic noise bias of the MLE/MAP, read off the model itself, to second order.
 
 For a likelihood of $N_\mathrm{pix}$ independent Gaussian pixels with means $\mu_p(\theta)$ and
 standard deviations $\sigma_p$, the first-order (Cox–Snell) bias of the MLE is
@@ -33,22 +33,69 @@ Two independent routes are implemented and tested against each other to 1e-12:
 * ``method="loglik"``: the Cox–Snell tensors from derivatives of the model's own log
   likelihood $L(\theta, d)$: $K = \partial^3_\theta L$ at $d = \mu(\theta)$ (exact, $\partial^3 L$
   is affine in $d$) and $J_{k,jm} = \sum_p \sigma_p^2\,\partial_{d_p}\partial_k L\;\partial_{d_p}\partial^2_{jm} L$.
+
+**Second order** (one free parameter, :func:`second_order_bias`): with the pixel sums
+$S_{ab} = \sum_p \mu^{(a)}_p\mu^{(b)}_p/\sigma_p^2$ ($F = S_{11}$) and $\ell_k = L_p^{(k)}$,
+
+$$
+\begin{aligned}
+b^{(2)} &= \frac{1}{F^3}\Big[\tfrac14 S_{23} - \tfrac18 S_{14}\Big]
+  + \frac{S_{12}S_{13} - \tfrac34 S_{12}S_{22}}{F^4} - \frac{9 S_{12}^3}{8F^5},\\
+b^{(1)}[b^{(1)}] &= \frac{1}{F^3}\Big[-\tfrac14 S_{14} - \tfrac34 S_{23}\Big]
+  + \frac{13\,S_{12}(S_{13}+S_{22})}{4F^4} - \frac{7S_{12}^3}{F^5},\\
+F^3 b^{(2)}_p &= \ell_1\ell_2 F + \tfrac12\ell_3 F - \ell_1 S_{13} - \tfrac12\ell_1 S_{22}
+  + \tfrac92\ell_1 S_{12}^2/F - \tfrac32\ell_1^2 S_{12} - \tfrac52\ell_2 S_{12},\\
+F^3 b^{(1)}[b^{(1)}]_p &= \ell_1\ell_2 F + \tfrac12\ell_3 F - \tfrac32\ell_1(S_{13}+S_{22})
+  + 7\ell_1 S_{12}^2/F - 2\ell_1^2 S_{12} - \tfrac52\ell_2 S_{12},
+\end{aligned}
+$$
+
+so that $\mathbb E\hat\beta - \beta = b^{(1)} + b^{(1)}_p + b^{(2)} + b^{(2)}_p + O(\nu^{-6})$ and
+$\mathbb E\, b(\hat\beta) = b + b^{(1)}[b^{(1)}] + b^{(1)}[b^{(1)}]_p + O(\nu^{-6})$, with
+$b^{(1)}[b^{(1)}] = b'b + \tfrac12 b''/F$. The derivations, and the two places where the
+paper's printed forms differ, are on the Derivations page.
 """
 
 from __future__ import annotations
 
+import re
 from typing import Any, Callable, NamedTuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
+import numpyro
 import numpyro.distributions as dist
+from jax.experimental import jet
 from jax.flatten_util import ravel_pytree
 from numpyro import handlers
 
-from .errors import ShapesValueError, require_x64
-from .fit import MapFit
+from .distributions import UniformDisk
+from .errors import ShapesValueError, check_positive, require_x64
+from .fit import MapFit, gaussian_observation
+from .models import FREE_CHOICES
+from .render import gaussian_continuum
 
-__all__ = ["BiasTerms", "Corrected", "noise_bias", "correct", "observation_site", "first_order_gaussian"]
+__all__ = [
+    "BiasTerms",
+    "PixelSums",
+    "SecondOrderTerms",
+    "ConvergenceSNR",
+    "Corrected",
+    "GlobalBias",
+    "GlobalCorrected",
+    "noise_bias",
+    "second_order_bias",
+    "nu_min",
+    "correct",
+    "global_bias",
+    "correct_global",
+    "continuum_galaxy_model",
+    "observation_site",
+    "first_order_gaussian",
+    "pixel_sums",
+    "second_order_gaussian",
+]
 
 
 class BiasTerms(NamedTuple):
@@ -72,37 +119,234 @@ class BiasTerms(NamedTuple):
         return self.first_order + self.prior
 
 
-def _unwrap_normal(fn):
-    """(Normal, mask) under Independent/Masked wrappers, or raise."""
-    mask = None
-    while True:
-        if isinstance(fn, dist.Independent):
-            fn = fn.base_dist
-        elif isinstance(fn, dist.MaskedDistribution):
-            m = fn._mask
-            mask = m if mask is None else (mask & m)
-            fn = fn.base_dist
-        elif isinstance(fn, dist.Normal):
-            return fn, mask
-        else:
-            raise ShapesValueError(f"the observation site must be a Normal (optionally masked / to_event); got {type(fn).__name__}")
+class PixelSums(NamedTuple):
+    r"""Weighted sums of products of mean derivatives, $S_{ab} = \sum_p \mu^{(a)}_p\mu^{(b)}_p/\sigma_p^2$.
 
-
-def observation_site(model: Callable, params: dict, obs_site: str = "image", **model_kwargs: Any) -> tuple:
-    """Mean, sigma and mask of the Gaussian observation site at ``params`` (from a trace).
-
-    Returns:
-        tuple: ``(loc, scale, weight, trace)`` -- the site's mean and standard deviation
-        (broadcast to the site's shape), 1/0 mask weights, and the full trace.
+    Every Gaussian-noise bias term through second order is a rational function of these
+    (Isserlis: the random parts $Z_a = \sum_p r_p\mu^{(a)}_p/\sigma_p^2$ of $L^{(a)}$ are jointly
+    Gaussian with covariance $S_{ab}$). $S_{00}$ is the squared S/N of the model itself.
+    In the paper's notation $n\bar F = S_{11}$, $n\bar K = -3S_{12} = -3n\bar J$,
+    $n\bar P = S_{22}$, $n\bar R = S_{23}$, $n\bar M = -(4S_{13} + 3S_{22})$,
+    $n\bar Q = -5(S_{14} + 2S_{23})$.
     """
-    tr = handlers.trace(handlers.seed(handlers.substitute(model, data=params), jax.random.PRNGKey(0))).get_trace(**model_kwargs)
-    if obs_site not in tr:
-        raise ShapesValueError(f"model has no site {obs_site!r}; sites: {sorted(tr)}")
-    normal, mask = _unwrap_normal(tr[obs_site]["fn"])
-    loc = normal.loc
-    scale = jnp.broadcast_to(normal.scale, jnp.shape(loc))
-    w = jnp.ones(jnp.shape(loc)) if mask is None else jnp.broadcast_to(jnp.asarray(mask, float), jnp.shape(loc))
-    return loc, scale, w, tr
+
+    s00: jax.Array
+    s11: jax.Array
+    s12: jax.Array
+    s13: jax.Array
+    s22: jax.Array
+    s14: jax.Array
+    s23: jax.Array
+
+
+class SecondOrderTerms(NamedTuple):
+    r"""One-parameter bias terms through $O(\nu^{-4})$ (all arrays: jit/vmap-able).
+
+    Attributes:
+        first_order: $b^{(1)} = -S_{12}/2F^2$ (MLE noise bias, $\propto\nu^{-2}$).
+        prior: $b^{(1)}_p = L_p'/F$ (prior shift of the MAP, $\propto\nu^{-2}$).
+        intrinsic: $b^{(2)}$, the intrinsic second-order noise bias ($\propto\nu^{-4}$).
+        intrinsic_prior: $b^{(2)}_p$, its prior-induced part for the MAP.
+        bias_on_bias: $b^{(1)}[b^{(1)}]$, the bias of $b^{(1)}(\hat\beta)$ as an estimate of
+            $b^{(1)}(\beta)$ (noise part).
+        bias_on_bias_prior: $b^{(1)}[b^{(1)}]_p$, its prior-induced part.
+        fisher: $F = S_{11}$.
+        sums: the :class:`PixelSums`.
+        log_prior_derivs: ``(3,)`` $(L_p', L_p'', L_p''')$ at the parameter.
+    """
+
+    first_order: jax.Array
+    prior: jax.Array
+    intrinsic: jax.Array
+    intrinsic_prior: jax.Array
+    bias_on_bias: jax.Array
+    bias_on_bias_prior: jax.Array
+    fisher: jax.Array
+    sums: PixelSums
+    log_prior_derivs: jax.Array
+
+    first_total = property(lambda self: self.first_order + self.prior, doc=r"$b^{(1)} + b^{(1)}_p$: first-order bias of the mode.")
+    second_total = property(lambda self: self.intrinsic + self.intrinsic_prior, doc=r"$b^{(2)} + b^{(2)}_p$: intrinsic second-order bias of the mode.")
+    bias_on_bias_total = property(lambda self: self.bias_on_bias + self.bias_on_bias_prior, doc=r"$b^{(1)}[b^{(1)}] + b^{(1)}[b^{(1)}]_p$.")
+
+    @property
+    def residual_first_corrected(self) -> jax.Array:
+        r"""Bias of $\hat\beta^{(1)} = \hat\beta - b(\hat\beta)$ to $O(\nu^{-4})$: intrinsic minus bias-on-bias."""
+        return self.second_total - self.bias_on_bias_total
+
+    @property
+    def correction(self) -> jax.Array:
+        r"""What the second-order transform subtracts: $b^{(1)} + b^{(2)} - b^{(1)}[b^{(1)}]$ (prior parts included)."""
+        return self.first_total + self.residual_first_corrected
+
+
+# --------------------------------------------------------------------------------------
+# Reading the model
+# --------------------------------------------------------------------------------------
+
+
+def _trace(model, params, **model_kwargs):
+    return handlers.trace(handlers.seed(handlers.substitute(model, data=params), jax.random.PRNGKey(0))).get_trace(**model_kwargs)
+
+
+#: Mean, sigma and mask weights of the Gaussian observation site (from a trace); shared with
+#: the fast fitting path.
+observation_site = gaussian_observation
+
+
+def _latent_names(tr, obs_site):
+    return sorted(k for k, s in tr.items() if s["type"] == "sample" and not s["is_observed"] and k != obs_site)
+
+
+class _View(NamedTuple):
+    """The model as functions of its flattened latent parameters (closures; one configuration)."""
+
+    mean: Callable  # flat -> (P,) mean of the observation site
+    weight: jax.Array  # (P,) mask / sigma^2
+    log_prior: Callable  # flat -> sum of the latent sites' log densities
+
+
+def _view(model, latent, unravel, flat0, obs_site, kwargs) -> _View:
+    _, scale, w, _ = observation_site(model, unravel(flat0), obs_site, **kwargs)
+
+    def mean(tf):
+        return observation_site(model, unravel(tf), obs_site, **kwargs)[0].ravel()
+
+    def log_prior(tf):
+        t = _trace(model, unravel(tf), **kwargs)
+        return sum(jnp.sum(t[k]["fn"].log_prob(t[k]["value"])) for k in latent)
+
+    return _View(mean, (w / scale**2).ravel(), log_prior)
+
+
+def _taylor(f: Callable, t0: jax.Array, order: int) -> jax.Array:
+    """``[f(t0), f'(t0), ..., f^(order)(t0)]`` for ``f: R -> R^P``.
+
+    Taylor mode (``jax.experimental.jet``, one pass) unless ``f`` uses a primitive jet has no
+    rule for, or ``lax.pow`` (its jet rule goes through ``log x``: NaN for ``x < 0``); then
+    nested ``jacfwd``.
+    """
+    if not re.search(r"\bpow\b", str(jax.make_jaxpr(f)(t0))):
+        try:
+            y0, ys = jet.jet(f, (t0,), ((jnp.ones_like(t0),) + (jnp.zeros_like(t0),) * (order - 1),))
+            return jnp.stack([y0, *ys])
+        except (KeyError, NotImplementedError):  # a primitive without a jet rule
+            pass
+    out, g = [f(t0)], f
+    for _ in range(order):
+        g = jax.jacfwd(g)
+        out.append(g(t0))
+    return jnp.stack(out)
+
+
+def _first_order_core(view: _View, flat0, method: str):
+    if method == "gaussian":
+        jac = jax.jacfwd(view.mean)(flat0)
+        hess = jax.jacfwd(jax.jacfwd(view.mean))(flat0)
+        b, fisher = first_order_gaussian(jac, hess, view.weight)
+    else:
+        mu0 = view.mean(flat0)
+        weight = view.weight
+        sig2 = jnp.where(weight > 0, 1.0 / jnp.where(weight > 0, weight, 1.0), 0.0)
+
+        def loglik(tf, d):
+            return -0.5 * jnp.sum(weight * (d - view.mean(tf)) ** 2)
+
+        fisher = -jax.hessian(loglik)(flat0, mu0)
+        k3 = jax.jacfwd(jax.jacfwd(jax.jacfwd(loglik)))(flat0, mu0)  # E d3L = d3L at d = mu
+        dk = jax.jacfwd(jax.grad(loglik, argnums=0), argnums=1)(flat0, mu0)  # (k, P)
+        djm = jax.jacfwd(jax.hessian(loglik, argnums=0), argnums=1)(flat0, mu0)  # (k, k, P)
+        jkjm = jnp.einsum("p,kp,jmp->kjm", sig2, dk, djm)  # J_{k,jm}
+        finv = jnp.linalg.inv(fisher)
+        b = 0.5 * jnp.einsum("ij,km,jkm->i", finv, finv, k3 + 2.0 * jnp.transpose(jkjm, (1, 0, 2)))
+    prior_shift = jnp.linalg.solve(fisher, jax.grad(view.log_prior)(flat0))
+    return b, prior_shift, fisher
+
+
+def _second_order_core(view: _View, flat0, method: str):
+    del method
+
+    def scalar(f):
+        return lambda t: f(jnp.reshape(t, (1,)))
+
+    derivs = _taylor(scalar(view.mean), flat0[0], 4)  # (5, P): mu, mu', ..., mu''''
+    lp = _taylor(lambda t: jnp.atleast_1d(scalar(view.log_prior)(t)), flat0[0], 3)[1:, 0]
+    return second_order_gaussian(pixel_sums(derivs, view.weight), lp)
+
+
+_CORES = {"first": _first_order_core, "second": _second_order_core}
+_COMPILED: dict = {}
+_MAX_COMPILED = 64
+
+
+def _split_kwargs(kwargs: dict):
+    """Array leaves (traced) vs everything else (static, part of the compilation key)."""
+    leaves, treedef = jax.tree_util.tree_flatten(kwargs)
+    dynamic = tuple(i for i, v in enumerate(leaves) if isinstance(v, (jax.Array, np.ndarray)))
+    static = tuple((i, v) for i, v in enumerate(leaves) if i not in dynamic)
+    return [leaves[i] for i in dynamic], (treedef, dynamic, static)
+
+
+def _join_kwargs(dyn, layout) -> dict:
+    treedef, dynamic, static = layout
+    leaves = [None] * (len(dynamic) + len(static))
+    for i, v in zip(dynamic, dyn):
+        leaves[i] = v
+    for i, v in static:
+        leaves[i] = v
+    return jax.tree_util.tree_unflatten(treedef, leaves)
+
+
+def _evaluate(kind: str, model, params: dict, obs_site: str, method: str, model_kwargs: dict):
+    """Validate, then run the (cached, jitted) core ``kind`` at ``params``. Returns (result, names)."""
+    model_kwargs = {k: v for k, v in model_kwargs.items() if k != "image"}
+    params = {k: jnp.asarray(v, dtype=jnp.float64) for k, v in params.items()}
+    box: dict = {}
+
+    def probe(p):  # abstract trace: site names and validation, nothing compiled
+        _, _, _, tr = observation_site(model, p, obs_site, **model_kwargs)
+        box["latent"] = tuple(_latent_names(tr, obs_site))
+        return 0.0
+
+    jax.eval_shape(probe, params)
+    latent = box["latent"]
+    missing = set(latent) - set(params)
+    if missing:
+        raise ShapesValueError(f"params must give every latent site; missing {sorted(missing)}")
+    sub = {k: params[k] for k in latent}
+    flat0, unravel = ravel_pytree(sub)
+    names = []
+    for k in latent:
+        s = jnp.shape(sub[k])
+        names += [k] if s == () else [f"{k}[{i}]" for i in range(int(np.prod(s)))]
+    if kind == "second" and flat0.shape[0] != 1:
+        raise ShapesValueError(
+            f"params: second-order terms need exactly one free scalar parameter (1-D, as in the paper); "
+            f"got {flat0.shape[0]}: {tuple(names)}"
+        )
+
+    sigma = model_kwargs.pop("noise_sigma", None)
+    dyn, layout = _split_kwargs(model_kwargs)
+    key = (kind, method, model, obs_site, latent, tuple(jnp.shape(sub[k]) for k in latent), sigma is None, layout)
+
+    def run(flat, dyn_, sigma_):
+        kw = _join_kwargs(dyn_, layout)
+        if sigma_ is not None:
+            kw["noise_sigma"] = sigma_
+        return _CORES[kind](_view(model, latent, unravel, flat, obs_site, kw), flat, method)
+
+    try:
+        hash(key)
+    except TypeError:  # unhashable static argument: no caching, still compiled
+        fn = jax.jit(run)
+    else:
+        if key not in _COMPILED:
+            if len(_COMPILED) >= _MAX_COMPILED:
+                _COMPILED.pop(next(iter(_COMPILED)))
+            _COMPILED[key] = jax.jit(run)
+        fn = _COMPILED[key]
+    sigma = None if sigma is None else jnp.asarray(sigma, dtype=jnp.float64)
+    return fn(flat0, dyn, sigma), tuple(names)
 
 
 def first_order_gaussian(jac: jax.Array, hess: jax.Array, weight: jax.Array) -> tuple[jax.Array, jax.Array]:
@@ -123,8 +367,53 @@ def first_order_gaussian(jac: jax.Array, hess: jax.Array, weight: jax.Array) -> 
     return b, fisher
 
 
-def _latent_names(tr, obs_site):
-    return sorted(k for k, s in tr.items() if s["type"] == "sample" and not s["is_observed"] and k != obs_site)
+def pixel_sums(derivs: jax.Array, weight: jax.Array) -> PixelSums:
+    r"""$S_{ab} = \sum_p w_p\,\mu^{(a)}_p\mu^{(b)}_p$ from ``derivs[a] = μ^(a)`` (``(5, P)``) and ``weight = 1/σ²``."""
+
+    def s(a, b):
+        return jnp.sum(weight * derivs[a] * derivs[b])
+
+    return PixelSums(s(0, 0), s(1, 1), s(1, 2), s(1, 3), s(2, 2), s(1, 4), s(2, 3))
+
+
+def second_order_gaussian(sums: PixelSums, log_prior_derivs: jax.Array = (0.0, 0.0, 0.0)) -> SecondOrderTerms:
+    r"""All one-parameter bias terms through $O(\nu^{-4})$ for Gaussian noise, from pixel sums.
+
+    Derived by solving $L'(\hat\beta) + L_p'(\hat\beta) = 0$ order by order in the noise and
+    taking Gaussian expectations (Derivations page). With $F = S_{11}$, $\ell_k = L_p^{(k)}$:
+
+    $$
+    \begin{aligned}
+    b^{(1)} &= -\frac{S_{12}}{2F^2},\qquad b^{(1)}_p = \frac{\ell_1}{F},\\
+    b^{(2)} &= \frac{2S_{23} - S_{14}}{8F^3} + \frac{S_{12}(4S_{13} - 3S_{22})}{4F^4} - \frac{9S_{12}^3}{8F^5},\\
+    b^{(1)}[b^{(1)}] &= -\frac{S_{14} + 3S_{23}}{4F^3} + \frac{13S_{12}(S_{13} + S_{22})}{4F^4} - \frac{7S_{12}^3}{F^5},\\
+    F^3 b^{(2)}_p &= \ell_1\ell_2F + \tfrac12\ell_3F - \ell_1S_{13} - \tfrac12\ell_1S_{22} + \tfrac{9\ell_1S_{12}^2}{2F} - \tfrac32\ell_1^2S_{12} - \tfrac52\ell_2S_{12},\\
+    F^3 b^{(1)}[b^{(1)}]_p &= \ell_1\ell_2F + \tfrac12\ell_3F - \tfrac32\ell_1(S_{13} + S_{22}) + \tfrac{7\ell_1S_{12}^2}{F} - 2\ell_1^2S_{12} - \tfrac52\ell_2S_{12}.
+    \end{aligned}
+    $$
+
+    Args:
+        sums: the :class:`PixelSums`.
+        log_prior_derivs: $(L_p', L_p'', L_p''')$ (zeros: flat prior, the MLE).
+
+    Returns:
+        :class:`SecondOrderTerms`.
+    """
+    s = sums
+    f = s.s11
+    l1, l2, l3 = (jnp.asarray(v, dtype=f.dtype) for v in log_prior_derivs)
+    b1 = -s.s12 / (2 * f**2)
+    b2 = (2 * s.s23 - s.s14) / (8 * f**3) + s.s12 * (4 * s.s13 - 3 * s.s22) / (4 * f**4) - 9 * s.s12**3 / (8 * f**5)
+    bb = -(s.s14 + 3 * s.s23) / (4 * f**3) + 13 * s.s12 * (s.s13 + s.s22) / (4 * f**4) - 7 * s.s12**3 / f**5
+    common = l1 * l2 * f + 0.5 * l3 * f - 2.5 * l2 * s.s12
+    b2p = (common - l1 * s.s13 - 0.5 * l1 * s.s22 + 4.5 * l1 * s.s12**2 / f - 1.5 * l1**2 * s.s12) / f**3
+    bbp = (common - 1.5 * l1 * (s.s13 + s.s22) + 7 * l1 * s.s12**2 / f - 2 * l1**2 * s.s12) / f**3
+    return SecondOrderTerms(b1, l1 / f, b2, b2p, bb, bbp, f, s, jnp.stack([l1, l2, l3]))
+
+
+# --------------------------------------------------------------------------------------
+# Public entry points
+# --------------------------------------------------------------------------------------
 
 
 def noise_bias(
@@ -146,7 +435,8 @@ def noise_bias(
         method: ``"gaussian"`` (closed form from the mean) or ``"loglik"`` (Cox–Snell tensors
             from the model's log likelihood); they agree to rounding.
         **model_kwargs: the model's keyword arguments (``noise_sigma=``, ``flux=``, ``prior=``...;
-            ``image`` is ignored).
+            ``image`` is ignored). Array arguments and ``noise_sigma`` are traced; the others
+            are compiled in (a compiled evaluator is cached per model and argument values).
 
     Returns:
         :class:`BiasTerms` in the flattened order of ``sorted(params)``.
@@ -154,61 +444,96 @@ def noise_bias(
     require_x64("noise_bias")
     if method not in ("gaussian", "loglik"):
         raise ShapesValueError(f"method must be 'gaussian' or 'loglik', got {method!r}")
-    model_kwargs = {k: v for k, v in model_kwargs.items() if k != "image"}
-    params = {k: jnp.asarray(v, dtype=jnp.float64) for k, v in params.items()}
-    _, scale, w, tr = observation_site(model, params, obs_site, **model_kwargs)
-    latent = _latent_names(tr, obs_site)
-    missing = set(latent) - set(params)
-    if missing:
-        raise ShapesValueError(f"params must give every latent site; missing {sorted(missing)}")
-    flat0, unravel = ravel_pytree({k: params[k] for k in latent})
+    (b, prior_shift, fisher), names = _evaluate("first", model, params, obs_site, method, model_kwargs)
+    return BiasTerms(b, prior_shift, fisher, names)
 
-    def mean_flat(tf):
-        return observation_site(model, unravel(tf), obs_site, **model_kwargs)[0].ravel()
 
-    weight = (w / scale**2).ravel()
+def second_order_bias(model: Callable, params: dict, *, obs_site: str = "image", **model_kwargs: Any) -> SecondOrderTerms:
+    r"""First- and second-order bias terms of the mode of a one-parameter ``model`` at ``params``.
 
-    def log_prior(tf):
-        t = handlers.trace(handlers.seed(handlers.substitute(model, data=unravel(tf)), jax.random.PRNGKey(0))).get_trace(**model_kwargs)
-        return sum(jnp.sum(t[k]["fn"].log_prob(t[k]["value"])) for k in latent)
+    The observation site's mean is differentiated to 4th order (Taylor mode, float64) and the
+    log prior to 3rd; the terms follow from :func:`second_order_gaussian`. Generic: any
+    NumPyro model whose observation site is Gaussian and which has a single free scalar
+    latent site (e.g. ``galaxy_model(free="e1", ...)``).
 
-    if method == "gaussian":
-        jac = jax.jacfwd(mean_flat)(flat0)
-        hess = jax.jacfwd(jax.jacfwd(mean_flat))(flat0)
-        b, fisher = first_order_gaussian(jac, hess, weight)
+    Args:
+        model: the NumPyro model.
+        params: ``{name: value}`` for its single latent site.
+        obs_site: name of the observation site.
+        **model_kwargs: the model's keyword arguments (as in :func:`noise_bias`).
+
+    Returns:
+        :class:`SecondOrderTerms`.
+
+    Raises:
+        ShapesValueError: the model has more than one free parameter (``params``), or a
+            latent site is missing.
+        ShapesPrecisionError: x64 is off.
+    """
+    require_x64("second_order_bias")
+    terms, _ = _evaluate("second", model, params, obs_site, "gaussian", model_kwargs)
+    return terms
+
+
+class ConvergenceSNR(NamedTuple):
+    r"""S/N below which the perturbative series stops converging (paper figs. 4 and 8).
+
+    Attributes:
+        equal: $\nu_\mathrm{min}$, where $|b^{(2)}| = |b^{(1)}|$.
+        ten_percent: where $|b^{(2)}| = 0.1\,|b^{(1)}|$ ($= \sqrt{10}\,\nu_\mathrm{min}$).
+    """
+
+    equal: jax.Array
+    ten_percent: jax.Array
+
+
+def nu_min(terms: SecondOrderTerms, snr: jax.Array | None = None) -> ConvergenceSNR:
+    r"""$\nu_\mathrm{min}$: the S/N at which the intrinsic second-order bias equals the first-order one.
+
+    Since $b^{(1)} = c_1\nu^{-2}$ and $b^{(2)} = c_2\nu^{-4}$ at a fixed galaxy (prior parts
+    included: they scale the same way), $|b^{(2)}| = f\,|b^{(1)}|$ at
+    $\nu^2 = |c_2/c_1|/f$, i.e.
+
+    $$
+    \nu_\mathrm{min} = \nu\,\sqrt{\left|\frac{b^{(2)} + b^{(2)}_p}{b^{(1)} + b^{(1)}_p}\right|},
+    \qquad \nu_{10\%} = \sqrt{10}\,\nu_\mathrm{min},
+    $$
+
+    where $\nu$ is the S/N at which ``terms`` were evaluated; the result does not depend on
+    that noise level.
+
+    Args:
+        terms: from :func:`second_order_bias` at some ``noise_sigma``.
+        snr: the S/N belonging to that ``noise_sigma`` in the convention wanted, e.g.
+            ``numpyro_shapes.sims.snr_for_noise_sigma(noise_sigma)`` for the paper's
+            (reference galaxy at $e = (0.3, 0)$). Default: the model's own S/N at the given
+            parameters, $\sqrt{S_{00}} = \sqrt{\sum_p \mu_p^2/\sigma_p^2}$.
+
+    Returns:
+        :class:`ConvergenceSNR`.
+    """
+    if snr is None:
+        snr = jnp.sqrt(terms.sums.s00)
     else:
-        mu0 = mean_flat(flat0)
-        sig2 = jnp.where(weight > 0, 1.0 / jnp.where(weight > 0, weight, 1.0), 0.0)
-
-        def loglik(tf, d):
-            return -0.5 * jnp.sum(weight * (d - mean_flat(tf)) ** 2)
-
-        fisher = -jax.hessian(loglik)(flat0, mu0)
-        k3 = jax.jacfwd(jax.jacfwd(jax.jacfwd(loglik)))(flat0, mu0)  # E d3L = d3L at d = mu
-        dk = jax.jacfwd(jax.grad(loglik, argnums=0), argnums=1)(flat0, mu0)  # (k, P)
-        djm = jax.jacfwd(jax.hessian(loglik, argnums=0), argnums=1)(flat0, mu0)  # (k, k, P)
-        jkjm = jnp.einsum("p,kp,jmp->kjm", sig2, dk, djm)  # J_{k,jm}
-        finv = jnp.linalg.inv(fisher)
-        b = 0.5 * jnp.einsum("ij,km,jkm->i", finv, finv, k3 + 2.0 * jnp.transpose(jkjm, (1, 0, 2)))
-    prior_shift = jnp.linalg.solve(fisher, jax.grad(log_prior)(flat0))
-    names = []
-    for k in latent:
-        s = jnp.shape(params[k])
-        names += [k] if s == () else [f"{k}[{i}]" for i in range(int(jnp.size(params[k])))]
-    return BiasTerms(b, prior_shift, fisher, tuple(names))
+        check_positive("snr", snr)
+    nu = jnp.asarray(snr, dtype=jnp.float64) * jnp.sqrt(jnp.abs(terms.second_total / terms.first_total))
+    return ConvergenceSNR(nu, jnp.sqrt(10.0) * nu)
 
 
 class Corrected(NamedTuple):
-    """First-order bias-corrected estimates of a :class:`~numpyro_shapes.fit.MapFit`.
+    """Bias-corrected estimates of a :class:`~numpyro_shapes.fit.MapFit`.
 
     Attributes:
-        estimate: ``(n, k)`` $\\hat\\beta^{(1)} = \\hat\\beta - b^{(1)}(\\hat\\beta) - F^{-1}\\nabla L_p(\\hat\\beta)$;
-            NaN for galaxies whose fit did not converge (they must not enter any average).
+        estimate: ``(n, k)`` $\\hat\\beta^{(1)} = \\hat\\beta - b^{(1)}(\\hat\\beta) - F^{-1}\\nabla L_p(\\hat\\beta)$
+            (order 1) or $\\hat\\beta^{(2)}$ (order 2); NaN for galaxies whose fit did not
+            converge (they must not enter any average).
         raw: ``(n, k)`` the uncorrected modes.
         noise: ``(n, k)`` the noise-bias term $b^{(1)}$ used.
         prior: ``(n, k)`` the prior term used (0 for the MLE).
         valid: ``(n,)`` True where the fit converged (and the correction is finite).
         names: flattened parameter names.
+        second: order 2 only: the ``(n,)``-batched :class:`SecondOrderTerms` at the estimates
+            (``None`` for order 1).
     """
 
     estimate: jax.Array
@@ -217,39 +542,253 @@ class Corrected(NamedTuple):
     prior: jax.Array
     valid: jax.Array
     names: tuple
+    second: SecondOrderTerms | None = None
+
+
+def _check_order(order: int, k: int) -> None:
+    if order not in (1, 2):
+        raise ShapesValueError(f"order must be 1 or 2, got {order!r}")
+    if order == 2 and k != 1:
+        raise ShapesValueError(f"order=2 needs a fit with exactly one free parameter (1-D, as in the paper); this fit has {k}")
+
+
+def _terms_of_order(order: int, model, params, **kwargs):
+    """Array-only terms (vmappable): :class:`BiasTerms` without names, or :class:`SecondOrderTerms`."""
+    if order == 1:
+        return noise_bias(model, params, **kwargs)._replace(names=())
+    return second_order_bias(model, params, **kwargs)
+
+
+def _batched_terms(spec, flat: jax.Array, sigma: jax.Array, order: int):
+    """Bias terms of ``spec``'s model at each row of ``flat`` (noise ``sigma`` per row)."""
+    kwargs = dict(spec.model_kwargs)
+    template = {n: jnp.zeros(s) for n, s in zip(spec.names, spec.shapes)}
+    _, unravel = ravel_pytree(template)
+    return jax.jit(jax.vmap(lambda f, s: _terms_of_order(order, spec.model, unravel(f), noise_sigma=s, **kwargs)))(flat, sigma)
 
 
 def correct(fit: MapFit, order: int = 1) -> Corrected:
-    r"""The paper's post-processing transform, per galaxy: $\hat\beta^{(1)} = \hat\beta - b^{(1)}(\hat\beta)$.
+    r"""The paper's post-processing transform, per galaxy, with the terms at the estimate.
+
+    * order 1: $\hat\beta^{(1)} = \hat\beta - b^{(1)}(\hat\beta)$ (prior term included for a MAP);
+    * order 2 (one free parameter): $\hat\beta^{(2)} = \hat\beta - b^{(1)}(\hat\beta) - b^{(2)}(\hat\beta) + b^{(1)}[b^{(1)}](\hat\beta)$,
+      each term with its prior part for a MAP. Its bias is $O(\nu^{-6})$.
 
     The bias terms are evaluated at the estimate itself (the MLE/MAP as a proxy for the truth),
     from the same model and arguments that were fitted, batched with ``vmap``.
 
     Args:
         fit: a :class:`~numpyro_shapes.fit.MapFit`.
-        order: 1 (first order). Second order is not implemented yet and raises.
+        order: 1 or 2.
 
     Returns:
         :class:`Corrected`.
 
     Raises:
-        ShapesValueError: ``order`` other than 1.
+        ShapesValueError: ``order`` not 1 or 2, or ``order=2`` on a fit with more than one
+            free parameter.
         ShapesPrecisionError: x64 is off.
     """
     require_x64("correct")
-    if order != 1:
-        raise ShapesValueError(f"order must be 1 (second-order correction is not implemented yet), got {order!r}")
-    spec = fit.spec
-    kwargs = {k: v for k, v in spec.model_kwargs.items()}
-    template = {n: jnp.zeros(s) for n, s in zip(spec.names, spec.shapes)}
-    _, unravel = ravel_pytree(template)
-
-    def one(flat, sigma):
-        t = noise_bias(spec.model, unravel(flat), noise_sigma=sigma, **kwargs)
-        return t.first_order, t.prior
-
-    b, p = jax.jit(jax.vmap(one))(fit.flat, fit.noise_sigma)
-    est = fit.flat - b - p
+    _check_order(order, fit.flat.shape[-1])
+    terms = _batched_terms(fit.spec, fit.flat, fit.noise_sigma, order)
+    if order == 1:
+        b, p, second = terms.first_order, terms.prior, None
+        est = fit.flat - b - p
+    else:
+        b, p, second = terms.first_order[:, None], terms.prior[:, None], terms
+        est = fit.flat - terms.correction[:, None]
     valid = fit.converged & jnp.all(jnp.isfinite(est), axis=-1)
     est = jnp.where(valid[:, None], est, jnp.nan)
-    return Corrected(est, fit.flat, b, p, valid, spec.flat_names)
+    return Corrected(est, fit.flat, b, p, valid, fit.spec.flat_names, second)
+
+
+class GlobalBias(NamedTuple):
+    r"""Population-averaged bias $\langle b\rangle_S$ (paper eq. ggl).
+
+    Attributes:
+        mean: ``(k,)`` weighted mean of ``per_sample``.
+        per_sample: ``(n, k)`` the bias at each sample point: $b^{(1)} + b^{(1)}_p$ (order 1)
+            or $b^{(1)} + b^{(1)}_p + b^{(2)} + b^{(2)}_p$ (order 2; no bias-on-bias: the
+            points are true parameters).
+        weights: ``(n,)`` normalised weights used.
+    """
+
+    mean: jax.Array
+    per_sample: jax.Array
+    weights: jax.Array
+
+
+def _bias_of_order(terms, order: int) -> jax.Array:
+    if order == 1:
+        return terms.total
+    return (terms.first_total + terms.second_total)[..., None]
+
+
+def _average(per_sample: jax.Array, weights: jax.Array | None) -> GlobalBias:
+    n = per_sample.shape[0]
+    w = jnp.ones(n) if weights is None else jnp.asarray(weights, dtype=jnp.float64)
+    if w.shape != (n,):
+        raise ShapesValueError(f"weights must have shape ({n},) (one per sample), got {w.shape}")
+    if not bool(jnp.all(w >= 0)) or not float(jnp.sum(w)) > 0:
+        raise ShapesValueError("weights must be >= 0 with a positive sum")
+    w = w / jnp.sum(w)
+    return GlobalBias(jnp.sum(w[:, None] * per_sample, axis=0), per_sample, w)
+
+
+def global_bias(
+    model: Callable,
+    params: dict,
+    *,
+    order: int = 1,
+    weights: jax.Array | None = None,
+    obs_site: str = "image",
+    **model_kwargs: Any,
+) -> GlobalBias:
+    r"""$\langle b(\beta_s)\rangle_S$: the bias averaged over a sample of true parameters.
+
+    The global correction of the paper's sections 5–6 subtracts this from the average of the
+    uncorrected estimates, $\langle\hat\beta\rangle_S - \langle b(\beta_s)\rangle_S$: its
+    residual is the source-averaged intrinsic second-order bias at order 1 (no bias-on-bias
+    term, because the bias is evaluated at the truth), and $O(\nu^{-6})$ at order 2.
+
+    Args:
+        model: the NumPyro model.
+        params: a batch of true parameters ``{name: (n, *site_shape)}``.
+        order: 1 (any number of parameters) or 2 (one free parameter).
+        weights: optional ``(n,)`` non-negative weights (e.g. prior weights on a grid).
+        obs_site: name of the observation site.
+        **model_kwargs: the model's arguments (a single ``noise_sigma`` for the sample).
+
+    Returns:
+        :class:`GlobalBias`.
+    """
+    require_x64("global_bias")
+    params = {k: jnp.asarray(v, dtype=jnp.float64) for k, v in params.items()}
+    sizes = {int(jnp.shape(v)[0]) if jnp.ndim(v) else None for v in params.values()}
+    if len(sizes) != 1 or None in sizes:
+        raise ShapesValueError(f"params must be a batch with one leading length for every site, got shapes {[jnp.shape(v) for v in params.values()]}")
+    if order not in (1, 2):
+        raise ShapesValueError(f"order must be 1 or 2, got {order!r}")
+    terms = jax.jit(jax.vmap(lambda p: _terms_of_order(order, model, p, obs_site=obs_site, **model_kwargs)))(params)
+    return _average(_bias_of_order(terms, order), weights)
+
+
+class GlobalCorrected(NamedTuple):
+    r"""Globally corrected population mean $\langle\hat\beta\rangle_S - \langle b\rangle_S$.
+
+    Attributes:
+        estimate: ``(k,)`` the corrected mean.
+        raw_mean: ``(k,)`` mean of the valid uncorrected estimates.
+        raw_stderr: ``(k,)`` its standard error (sample standard deviation / $\sqrt{n}$).
+        bias: the :class:`GlobalBias` subtracted.
+        n_valid: number of converged fits averaged.
+    """
+
+    estimate: jax.Array
+    raw_mean: jax.Array
+    raw_stderr: jax.Array
+    bias: GlobalBias
+    n_valid: jax.Array
+
+
+def correct_global(fit: MapFit, truth: jax.Array | None = None, *, order: int = 1, weights: jax.Array | None = None) -> GlobalCorrected:
+    r"""Global correction of a batch of fits: $\langle\hat\beta\rangle_S - \langle b(\beta_s)\rangle_S$.
+
+    Args:
+        fit: a :class:`~numpyro_shapes.fit.MapFit` of the population (converged fits enter
+            the mean; the others are left out).
+        truth: ``(m, k)`` flattened true parameters of the source population (the paper's
+            known intrinsic distribution), evaluated with the fit's model and noise
+            (``m == n``: paired with each galaxy's noise; else the fit's noise must be one
+            value). ``None``: the bias is averaged over the valid estimates themselves, which
+            brings back the bias-on-bias term at second order.
+        order: 1 or 2 (2: one free parameter).
+        weights: optional ``(m,)`` weights of the truth sample.
+
+    Returns:
+        :class:`GlobalCorrected`.
+    """
+    require_x64("correct_global")
+    _check_order(order, fit.flat.shape[-1])
+    valid = np.asarray(fit.converged)
+    if not valid.any():
+        raise ShapesValueError("fit has no converged galaxy to average")
+    raw = fit.flat[valid]
+    sig = fit.noise_sigma
+    if truth is None:
+        sample, sample_sigma = raw, sig[valid]
+    else:
+        sample = jnp.atleast_2d(jnp.asarray(truth, dtype=jnp.float64))
+        if sample.shape[-1] != fit.flat.shape[-1]:
+            raise ShapesValueError(f"truth must be (m, {fit.flat.shape[-1]}) flattened parameters, got shape {sample.shape}")
+        if sample.shape[0] == fit.flat.shape[0]:
+            sample_sigma = sig
+        elif bool(jnp.all(sig == sig[:1])):
+            sample_sigma = jnp.broadcast_to(sig[:1], (sample.shape[0],) + sig.shape[1:])
+        else:
+            raise ShapesValueError("truth: with per-galaxy noise levels give one truth row per fitted galaxy")
+    terms = _batched_terms(fit.spec, sample, sample_sigma, order)
+    gb = _average(_bias_of_order(terms, order), weights)
+    n = raw.shape[0]
+    mean = jnp.mean(raw, axis=0)
+    stderr = jnp.std(raw, axis=0, ddof=1) / jnp.sqrt(n) if n > 1 else jnp.full_like(mean, jnp.nan)
+    return GlobalCorrected(mean - gb.mean, mean, stderr, gb, jnp.asarray(n))
+
+
+# --------------------------------------------------------------------------------------
+# Continuum limit
+# --------------------------------------------------------------------------------------
+
+
+def continuum_galaxy_model(
+    image: jax.Array | None = None,
+    *,
+    noise_sigma: jax.Array,
+    flux: jax.Array,
+    free: str = "e1",
+    e_fixed: jax.Array = (0.0, 0.0),
+    size: float = 1.2,
+    prior: dist.Distribution | None = None,
+    psf_sigma: float | None = None,
+    pixel_scale: float = 1.0,
+    order: int = 16,
+) -> None:
+    r"""The galaxy model in the continuum (zero pixel size) limit, for the bias engine.
+
+    Same latent ellipticity site (and default flat priors) as
+    :func:`~numpyro_shapes.models.galaxy_model`, but the observation site ``image`` is the
+    vector of pseudo-pixels of :func:`~numpyro_shapes.render.gaussian_continuum`, whose sums
+    of derivative products are the continuum integrals,
+    $\sum_k \partial^a\mu_k\partial^b\mu_k = a^2\!\int \partial^a I\,\partial^b I\,d^2x$. Every
+    pixel sum $S_{ab}$ — hence every bias term of :func:`noise_bias` and
+    :func:`second_order_bias` — is then its continuum limit at the same ``noise_sigma`` per
+    pixel of size ``pixel_scale`` (paper figs. 1–3, 5–6). Use it for bias terms only: it is
+    not an image (``order**2`` nodes, in no spatial order).
+
+    Args:
+        image: ignored by the bias engine (``None`` simulates).
+        noise_sigma: noise per pixel of size ``pixel_scale``.
+        flux: total flux $S_T$ (held fixed as $e$ varies).
+        free: ``"e"``, ``"e1"`` or ``"e2"`` (the other component from ``e_fixed``).
+        e_fixed: ``(e1, e2)`` for the fixed component.
+        size: scale length $r$.
+        prior: prior of the free site (default flat: MLE).
+        psf_sigma: Gaussian PSF width or ``None``.
+        pixel_scale: pixel size the noise refers to.
+        order: Gauss–Hermite nodes per axis (>= 9 for 4th derivatives).
+    """
+    if free not in FREE_CHOICES:
+        raise ShapesValueError(f"free must be one of {FREE_CHOICES}, got {free!r}")
+    if int(order) != order or order < 9:
+        raise ShapesValueError(f"order must be an integer >= 9 (Gauss-Hermite nodes per axis, exact for 4th derivatives), got {order!r}")
+    check_positive("noise_sigma", noise_sigma)
+    check_positive("size", size)
+    if free == "e":
+        e = numpyro.sample("e", UniformDisk() if prior is None else prior)
+    else:
+        value = numpyro.sample(free, dist.Uniform(-1.0, 1.0) if prior is None else prior)
+        fixed = jnp.asarray(e_fixed, dtype=jnp.result_type(value, float))
+        e = jnp.stack([value, fixed[1]] if free == "e1" else [fixed[0], value])
+    mean = gaussian_continuum(e, size, flux, psf_sigma=psf_sigma, pixel_scale=pixel_scale, order=order)
+    numpyro.sample("image", dist.Normal(mean, noise_sigma).to_event(1), obs=image)

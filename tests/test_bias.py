@@ -8,7 +8,7 @@ import numpyro.distributions as dist
 import pytest
 
 from numpyro_shapes import EllipticityPrior, EllipticityPrior1D, galaxy_model
-from numpyro_shapes.bias import noise_bias
+from numpyro_shapes.bias import correct, correct_global, global_bias, noise_bias, second_order_bias
 from numpyro_shapes.errors import ShapesValueError
 from numpyro_shapes.render import flux_from_peak
 
@@ -61,8 +61,10 @@ def test_exponential_toy_against_closed_form_and_monte_carlo():
     a_hat = np.exp(beta) + sigma / np.sqrt(float(jnp.sum(a**2))) * rng.standard_normal(2_000_000)
     est = np.log(a_hat) - beta
     mean, err = est.mean(), est.std() / np.sqrt(est.size)
-    b2 = -1 / (4 * fisher**2)  # next term of E log(A_hat): -var^2 3/(4 A^4) + ... ; keep as scale only
-    assert abs(mean - float(terms.first_order[0])) < 4 * err + 10 * abs(b2)
+    # E log(A_hat) - beta = -1/(2F) - 3/(4F^2) + ...: the second-order term from the engine
+    b2 = float(second_order_bias(_expo, {"beta": beta}, noise_sigma=sigma, template=a).intrinsic)
+    np.testing.assert_allclose(b2, -3 / (4 * fisher**2), rtol=1e-10)
+    assert abs(mean - float(terms.first_order[0]) - b2) < 4 * err
     assert abs(mean) > 10 * err  # the bias is really detected
 
 
@@ -132,39 +134,132 @@ def _square2d(image=None, noise_sigma=1.0, shape=(1, 4)):
     numpyro.sample("image", dist.Normal(jnp.full(shape, beta**2), noise_sigma).to_event(2), obs=image)
 
 
-def test_correct_on_fits_and_monte_carlo_bias_removal():
-    from numpyro_shapes.bias import correct
+SQ_BETA, SQ_SIGMA, SQ_N, SQ_BAD = 1.0, 0.2, 4, 5
+
+
+@pytest.fixture(scope="module")
+def square_fit():
+    """fit_map on 64 square-toy stamps (MLE sqrt(ybar)); stamp SQ_BAD has a NaN pixel."""
     from numpyro_shapes.fit import fit_map
 
-    beta, sigma, n = 1.0, 0.2, 4
-    s = sigma / np.sqrt(n)
     rng = np.random.default_rng(1)
-    y = beta**2 + sigma * rng.standard_normal((64, 1, n))
-    fit = fit_map(_square2d, jnp.asarray(y), noise_sigma=sigma, n_starts=1, shape=(1, n))
-    assert np.all(np.asarray(fit.converged))
-    np.testing.assert_allclose(fit.params["beta"], np.sqrt(y.mean(axis=(1, 2))), rtol=1e-9)  # MLE sqrt(ybar)
+    y = SQ_BETA**2 + SQ_SIGMA * rng.standard_normal((64, 1, SQ_N))
+    y[SQ_BAD, 0, 1] = np.nan
+    fit = fit_map(_square2d, jnp.asarray(y), noise_sigma=SQ_SIGMA, n_starts=1, shape=(1, SQ_N), nan_policy="flag")
+    return fit, y
+
+
+def test_correct_on_fits_and_monte_carlo_bias_removal(square_fit):
+    fit, y = square_fit
+    ok = np.arange(64) != SQ_BAD
+    assert list(np.flatnonzero(~np.asarray(fit.converged))) == [SQ_BAD]
+    s = SQ_SIGMA / np.sqrt(SQ_N)
+    b_fit = np.asarray(fit.params["beta"])[ok]
+    np.testing.assert_allclose(b_fit, np.sqrt(y.mean(axis=(1, 2)))[ok], rtol=1e-9)  # MLE sqrt(ybar)
     cor = correct(fit)
-    b_expect = -(s**2) / (8 * np.asarray(fit.params["beta"]) ** 3)
-    np.testing.assert_allclose(cor.noise[:, 0], b_expect, rtol=1e-9)
-    np.testing.assert_allclose(cor.estimate[:, 0], np.asarray(fit.params["beta"]) - b_expect, rtol=1e-12)
-    with pytest.raises(ShapesValueError, match="order"):
-        correct(fit, order=2)
+    b_expect = -(s**2) / (8 * b_fit**3)
+    np.testing.assert_allclose(cor.noise[ok, 0], b_expect, rtol=1e-9)
+    np.testing.assert_allclose(cor.estimate[ok, 0], b_fit - b_expect, rtol=1e-12)
+    assert cor.second is None and not bool(cor.valid[SQ_BAD]) and np.isnan(cor.estimate[SQ_BAD, 0])
 
     # Monte Carlo (1e6 draws of the exact MLE) in units of its own standard error:
     # the raw MLE is biased (> 10 SE); the first-order corrected one is not (< 4 SE).
-    m = 1_000_000
-    ybar = beta**2 + 0.1 * rng.standard_normal(m)
+    rng = np.random.default_rng(2)
+    m, n = 1_000_000, SQ_N
+    ybar = SQ_BETA**2 + 0.1 * rng.standard_normal(m)
     b_hat = np.sqrt(ybar)
     terms = jax.jit(jax.vmap(lambda b: noise_bias(_square, {"beta": b}, noise_sigma=0.1 * np.sqrt(n), n=n).first_order[0]))
     corrected = b_hat - np.asarray(terms(jnp.asarray(b_hat)))
     se = b_hat.std() / np.sqrt(m)
-    assert abs(b_hat.mean() - beta) > 10 * se
-    assert abs(corrected.mean() - beta) < 4 * se
+    assert abs(b_hat.mean() - SQ_BETA) > 10 * se
+    assert abs(corrected.mean() - SQ_BETA) < 4 * se
+
+
+def test_correct_order_2_is_the_papers_second_order_transform(square_fit):
+    """beta^(2) = beta - b1 - b2 + b1[b1] at the estimate: -s^2/8b^3, -15 s^4/128b^7, -15 s^4/64b^7."""
+    fit, _ = square_fit
+    ok = np.arange(64) != SQ_BAD
+    s = SQ_SIGMA / np.sqrt(SQ_N)
+    cor1, cor2 = correct(fit, order=1), correct(fit, order=2)
+    b = np.asarray(fit.flat[:, 0])
+    b1, b2, bb = -(s**2) / (8 * b**3), -15 * s**4 / (128 * b**7), -15 * s**4 / (64 * b**7)
+    np.testing.assert_allclose(cor2.second.first_order[ok], b1[ok], rtol=1e-10)
+    np.testing.assert_allclose(cor2.second.intrinsic[ok], b2[ok], rtol=1e-10)
+    np.testing.assert_allclose(cor2.second.bias_on_bias[ok], bb[ok], rtol=1e-10)
+    np.testing.assert_allclose(cor2.estimate[ok, 0], (b - b1 - b2 + bb)[ok], rtol=1e-12)
+    np.testing.assert_allclose(cor2.noise, cor1.noise, rtol=1e-14)  # same first-order term
+    assert list(np.asarray(cor2.valid)) == list(ok) and np.isnan(cor2.estimate[SQ_BAD, 0])
+    with pytest.raises(ShapesValueError, match="order must be 1 or 2"):
+        correct(fit, order=3)
+
+
+def _gh_expect(f, beta, s, n_nodes=60):
+    """E f(ybar), ybar ~ N(beta^2, s^2) (Gauss-Hermite; nodes stay at ybar > 0 for s <= 0.05)."""
+    z, w = np.polynomial.hermite_e.hermegauss(n_nodes)
+    return np.sum(w * f(np.asarray(beta)[..., None] ** 2 + s * z), axis=-1) / np.sum(w)
+
+
+def test_global_correction_leaves_only_the_intrinsic_term():
+    """Paper sec. 5: <beta_hat> - <b(beta_s)> keeps <b2> only; the per-galaxy correction keeps <b2 - b1[b1]>.
+
+    Exact expectations by quadrature over a population of true beta."""
+    s, n = 0.04, 4
+    truth = jnp.linspace(0.8, 1.3, 6)
+    kw = dict(noise_sigma=s * np.sqrt(n), n=n)
+    g1 = global_bias(_square, {"beta": truth}, order=1, **kw)
+    g2 = global_bias(_square, {"beta": truth}, order=2, **kw)
+    t = jax.vmap(lambda b: second_order_bias(_square, {"beta": b}, **kw))(truth)
+    b1 = lambda b: -(s**2) / (8 * b**3)  # noqa: E731
+    mean_raw = np.mean(_gh_expect(np.sqrt, truth, s) - np.asarray(truth))
+    per_galaxy = np.mean(_gh_expect(lambda y: np.sqrt(y) - b1(np.sqrt(y)), truth, s) - np.asarray(truth))
+    b2_mean, bb_mean = float(np.mean(t.intrinsic)), float(np.mean(t.bias_on_bias))
+    np.testing.assert_allclose(g1.mean[0], np.mean(b1(np.asarray(truth))), rtol=1e-10)
+    np.testing.assert_allclose(mean_raw - g1.mean[0], b2_mean, rtol=0.02)  # global, order 1: <b2>
+    np.testing.assert_allclose(per_galaxy, b2_mean - bb_mean, rtol=0.02)  # per galaxy: <b2 - b1[b1]>
+    resid2 = mean_raw - float(g2.mean[0])  # global, order 2: O(s^6)
+    np.testing.assert_allclose(resid2, np.mean(-315 * s**6 / (1024 * np.asarray(truth) ** 11)), rtol=0.05)
+    # weights: a weighted average of the same per-sample terms
+    w = jnp.arange(1.0, 7.0)
+    gw = global_bias(_square, {"beta": truth}, weights=w, **kw)
+    np.testing.assert_allclose(gw.mean, (w / w.sum()) @ gw.per_sample, rtol=1e-14)
+    with pytest.raises(ShapesValueError, match="weights"):
+        global_bias(_square, {"beta": truth}, weights=jnp.ones(3), **kw)
+    with pytest.raises(ShapesValueError, match="params must be a batch"):
+        global_bias(_square, {"beta": 1.0}, **kw)
+
+
+def test_global_bias_of_an_antisymmetric_population_vanishes():
+    """The e1 bias is odd in e1 (paper eq. 1Dm: c = 0), so <b> over +/-e_s is 0, at both orders."""
+    e = jnp.array([0.1, 0.25, 0.4])
+    sample = {"e1": jnp.concatenate([e, -e])}
+    kw = dict(noise_sigma=0.05, flux=FLUX, free="e1", prior=EllipticityPrior1D(0.3))
+    g = global_bias(galaxy_model, sample, order=2, **kw)
+    np.testing.assert_allclose(g.per_sample[:3], -g.per_sample[3:], rtol=1e-10)
+    assert abs(float(g.mean[0])) < 1e-12 * float(jnp.max(jnp.abs(g.per_sample)))
+
+
+def test_correct_global_on_fits(square_fit):
+    fit, _ = square_fit
+    ok = np.arange(64) != SQ_BAD
+    raw = np.asarray(fit.flat)[ok]
+    # over the estimates: the mean of the per-galaxy first-order corrected estimates
+    gc = correct_global(fit)
+    assert int(gc.n_valid) == 63
+    np.testing.assert_allclose(gc.raw_mean, raw.mean(0), rtol=1e-14)
+    np.testing.assert_allclose(gc.raw_stderr, raw.std(0, ddof=1) / np.sqrt(63), rtol=1e-12)
+    np.testing.assert_allclose(gc.estimate, np.nanmean(np.asarray(correct(fit).estimate), 0), rtol=1e-13)
+    # over a known population of true parameters (here: one true value)
+    truth = jnp.full((10, 1), SQ_BETA)
+    gt = correct_global(fit, truth, order=2)
+    s = SQ_SIGMA / np.sqrt(SQ_N)
+    np.testing.assert_allclose(gt.bias.mean[0], -(s**2) / 8 - 15 * s**4 / 128, rtol=1e-10)
+    np.testing.assert_allclose(gt.estimate, raw.mean(0) - gt.bias.mean, rtol=1e-14)
+    with pytest.raises(ShapesValueError, match="truth"):
+        correct_global(fit, jnp.ones((10, 2)))
 
 
 def test_correct_flags_failed_fits(key):
     from numpyro_shapes import sims
-    from numpyro_shapes.bias import correct
     from numpyro_shapes.fit import fit_map
 
     st = sims.noisy_stamps(key, jnp.tile(jnp.array([0.3, 0.0]), (3, 1)), snr=30.0)
@@ -173,5 +268,7 @@ def test_correct_flags_failed_fits(key):
     cor = correct(fit)
     assert list(np.asarray(cor.valid)) == [True, False, True]
     assert np.all(np.isnan(np.asarray(cor.estimate[1])))
+    with pytest.raises(ShapesValueError, match="order=2"):
+        correct(fit, order=2)  # second order is 1-D only
     direct = noise_bias(galaxy_model, {"e": fit.params["e"][0]}, noise_sigma=st.noise_sigma, flux=FLUX, prior=EllipticityPrior(0.3))
     np.testing.assert_allclose(cor.estimate[0], fit.flat[0] - direct.total, rtol=1e-10)

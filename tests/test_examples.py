@@ -40,3 +40,10 @@ def test_bias_correction_runs():
     # the MAP's prior pulls e1 = 0.3 towards 0: the prior term at the truth is negative in e1
     assert float(t.prior[0]) < 0
     np.testing.assert_allclose(cor.estimate, cor.raw - cor.noise - cor.prior, rtol=1e-12)
+    # order 2: the estimate is the paper's transform of the raw mode, term by term
+    c2 = out["corrected_order2"]
+    assert c2.estimate.shape == (3, 1) and np.all(np.asarray(c2.valid))
+    assert np.all(np.isfinite(np.asarray(c2.estimate)))
+    # nu_min: the second-order term equals the first order below the 10% point
+    conv = out["nu_min"]
+    assert 0 < float(conv.equal) < float(conv.ten_percent)

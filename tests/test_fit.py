@@ -280,17 +280,18 @@ def test_bad_and_extreme_inputs_give_flags_or_typed_errors(key):
     res = fit_map(galaxy_model, imgs, noise_sigma=sigma, nan_policy="flag", **kw)
     assert res.status_names() == ["CONVERGED", "NON_FINITE", "CONVERGED"]
     # a stamp of zeros: a valid answer (the MAP shrinks to the round galaxy) or a flag, never a silent NaN
-    zero = fit_map(galaxy_model, jnp.zeros((10, 10)), noise_sigma=sigma, **kw)
-    assert zero.status_names() == ["CONVERGED"] and np.all(np.isfinite(np.asarray(zero.flat)))
+    # (batches of 3 throughout: one compilation serves all these cases)
+    zero = fit_map(galaxy_model, jnp.zeros((3, 10, 10)), noise_sigma=sigma, **kw)
+    assert zero.status_names() == ["CONVERGED"] * 3 and np.all(np.isfinite(np.asarray(zero.flat)))
     # pure noise (S/N -> 0): the MAP is the prior's mode, e = 0
     noise_only = fit_map(galaxy_model, st.image, noise_sigma=1e6, **kw)
     assert np.all(np.asarray(noise_only.converged))
     np.testing.assert_allclose(noise_only.params["e"], 0.0, atol=1e-6)
     # noise-free (S/N -> infinity): the truth, to high precision
-    clean = sims.noiseless_stamps(E_REF).image
-    exact = fit_map(galaxy_model, clean, noise_sigma=1e-6, flux=FLUX, n_starts=1)
-    assert exact.status_names() == ["CONVERGED"]
-    np.testing.assert_allclose(exact.params["e"][0], E_REF, atol=1e-8)
+    clean = sims.noiseless_stamps(jnp.tile(E_REF, (3, 1))).image
+    exact = fit_map(galaxy_model, clean, noise_sigma=1e-6, **kw)
+    assert exact.status_names() == ["CONVERGED"] * 3
+    np.testing.assert_allclose(exact.params["e"], jnp.tile(E_REF, (3, 1)), atol=1e-8)
     # a sigma map with a zero is a typed error; masking the pixel instead works
     smap = jnp.full((10, 10), sigma).at[0, 0].set(0.0)
     with pytest.raises(ShapesValueError, match="noise_sigma"):
