@@ -153,6 +153,18 @@ def main(argv=None) -> dict:
         print(f"{'correct(order=1)':28s}: {rate_c:10.1f} gal/s   (first call incl. compile {t_first:.1f} s)")
         print(f"{name + ' + correct':28s}: {rate_fc:10.1f} gal/s   ratio to hsm {rate_fc / rate_hsm:7.4f}")
         out["correct"] = {"rate": rate_c, "fit_plus_correct_rate": rate_fc, "ratio": rate_fc / rate_hsm}
+    if args.cases in ("all", "fast"):
+        # the cost of the second-order transform (1-D fits, as in the paper)
+        one_d = dict(flux=flux, free="e1", prior=ns.EllipticityPrior1D(0.3), method="fast")
+        t_fit, _, res1 = _time_fit(images, sigma, args.batch_size, **one_d)
+        for order in (1, 2):
+            jax.block_until_ready(ns.bias.correct(res1, order=order).estimate)  # compile
+            t = time.perf_counter()
+            jax.block_until_ready(ns.bias.correct(res1, order=order).estimate)
+            dt = time.perf_counter() - t
+            print(f"1-D MAP fit {args.n / t_fit:8.1f} gal/s; correct(order={order}) {args.n / dt:10.1f} gal/s "
+                  f"({1e6 * dt / args.n:.1f} us/galaxy)", flush=True)
+            out[f"correct_1d_order{order}"] = {"rate": args.n / dt, "us_per_galaxy": 1e6 * dt / args.n}
     if args.stream:
         print(f"streaming {args.stream} stamps in chunks of {args.batch_size} (method='fast', 2-free MLE):")
         _stream(args.stream, args.batch_size, args.snr, flux, args.seed)

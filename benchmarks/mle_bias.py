@@ -28,7 +28,7 @@ def measure(n: int, snr: float, seed: int = 0, chunk: int = 8192) -> dict:
     """Mean bias of the e1 MLE over ``n`` stamps (n/2 antithetic pairs) at S/N ``snr``."""
     e = jnp.array([0.3, 0.0])
     flux = float(ns.render.flux_from_peak(e, 1.2))
-    clean = ns.sims.noiseless_stamps(e).image
+    clean = ns.sims.noiseless_stamps(e).image.reshape(10, 10)
     sigma = float(ns.sims.noise_sigma_for_snr(snr))
     kw = dict(noise_sigma=sigma, flux=flux, free="e1", method="fast", batch_size=chunk)
     key = jax.random.PRNGKey(seed)
