@@ -138,8 +138,8 @@ def main(argv=None) -> dict:
         print(f"{name:28s}: {rate:10.1f} gal/s   ratio to hsm {rate / rate_hsm:7.4f}   compile {comp:6.1f} s   "
               f"not converged {bad} {dict((k, v) for k, v in c.items() if v and k != 'CONVERGED')}", flush=True)
         out[name] = {"rate": rate, "ratio": rate / rate_hsm, "compile_s": comp, "status": c, "seconds": t}
-        if name.endswith("2-free MAP") or name.startswith("robust 2-free MAP"):
-            map_fit = (name, t, res) if map_fit is None else map_fit
+        if "2-free MAP" in name and map_fit is None:  # the first MAP case gets the correction timing
+            map_fit = (name, t, res)
     if map_fit is not None:
         name, t_fit, res = map_fit
         t = time.perf_counter()

@@ -31,6 +31,7 @@ Every galaxy gets a :class:`FitStatus`; a failing galaxy never stops the batch.
 from __future__ import annotations
 
 import enum
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from functools import partial
 from typing import Any, Callable, NamedTuple
@@ -741,8 +742,6 @@ def _run_chunks(run, images, sig, per_gal: bool, batch_size: int):
     Chunks are dispatched from two threads so both CPU cores work (XLA's CPU backend keeps
     one elementwise kernel on about one core); peak memory stays bounded by two chunks.
     """
-    from concurrent.futures import ThreadPoolExecutor
-
     n, ny, nx = images.shape
     bs = min(batch_size, n)
 
