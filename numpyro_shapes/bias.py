@@ -72,7 +72,7 @@ from numpyro import handlers
 
 from .distributions import UniformDisk
 from .errors import ShapesValueError, check_positive, require_x64
-from .fit import MapFit, gaussian_observation
+from .fit import MapFit, _freeze, gaussian_observation, map_chunks
 from .models import FREE_CHOICES
 from .render import gaussian_continuum
 
@@ -559,12 +559,29 @@ def _terms_of_order(order: int, model, params, **kwargs):
     return second_order_bias(model, params, **kwargs)
 
 
-def _batched_terms(spec, flat: jax.Array, sigma: jax.Array, order: int):
-    """Bias terms of ``spec``'s model at each row of ``flat`` (noise ``sigma`` per row)."""
-    kwargs = dict(spec.model_kwargs)
-    template = {n: jnp.zeros(s) for n, s in zip(spec.names, spec.shapes)}
-    _, unravel = ravel_pytree(template)
-    return jax.jit(jax.vmap(lambda f, s: _terms_of_order(order, spec.model, unravel(f), noise_sigma=s, **kwargs)))(flat, sigma)
+_TERM_RUNNERS: dict = {}
+_MAX_TERM_RUNNERS = 32
+
+
+def _terms_runner(spec, order: int):
+    """A jitted, vmapped bias-term evaluator for ``spec``'s model, cached like the fit runners
+    (on the model and the values of its arguments), so repeated ``correct`` calls on catalogues
+    of the same model reuse one compilation."""
+    key = (id(spec.model), _freeze(spec.model_kwargs), spec.names, spec.shapes, int(order))
+    if key not in _TERM_RUNNERS:
+        kwargs = dict(spec.model_kwargs)
+        template = {n: jnp.zeros(s) for n, s in zip(spec.names, spec.shapes)}
+        _, unravel = ravel_pytree(template)
+        fn = jax.jit(jax.vmap(lambda f, s: _terms_of_order(order, spec.model, unravel(f), noise_sigma=s, **kwargs)))
+        if len(_TERM_RUNNERS) >= _MAX_TERM_RUNNERS:
+            _TERM_RUNNERS.pop(next(iter(_TERM_RUNNERS)))
+        _TERM_RUNNERS[key] = (spec.model, fn)  # holding the model keeps its id unique
+    return _TERM_RUNNERS[key][1]
+
+
+def _batched_terms(spec, flat: jax.Array, sigma: jax.Array, order: int, batch_size: int = 4096):
+    """Bias terms of ``spec``'s model at each row of ``flat`` (noise ``sigma`` per row), in chunks."""
+    return map_chunks(_terms_runner(spec, order), (jnp.asarray(flat), jnp.asarray(sigma)), batch_size)
 
 
 def correct(fit: MapFit, order: int = 1) -> Corrected:

@@ -736,33 +736,56 @@ def fit_map(
     return MapFit(theta, flat, lp, gn, dec, h, nit, best, status, noise_out, spec)
 
 
-def _run_chunks(run, images, sig, per_gal: bool, batch_size: int):
-    """Apply a compiled runner chunk by chunk (padding the last chunk to reuse it).
+#: Smallest compiled chunk: fewer stamps are padded up to it, so small calls (a handful of
+#: fallback refits, a short S/N point) share one compilation instead of compiling per size.
+MIN_CHUNK = 32
 
-    Chunks are dispatched from two threads so both CPU cores work (XLA's CPU backend keeps
-    one elementwise kernel on about one core); peak memory stays bounded by two chunks.
+
+def chunk_size(n: int, batch_size: int) -> int:
+    """Compiled chunk length for ``n`` rows: ``n`` rounded up to a power of two, at least
+    :data:`MIN_CHUNK`, at most ``batch_size``. Only ``log2(batch_size / MIN_CHUNK) + 1``
+    distinct lengths ever occur, so varying ``n`` does not recompile for every new size."""
+    b = max(int(batch_size), 1)
+    return min(b, max(MIN_CHUNK, 1 << max(int(n) - 1, 0).bit_length()))
+
+
+def map_chunks(run: Callable, arrays: tuple, batch_size: int, *, threads: int = 2):
+    """``run(*chunk)`` over fixed-length chunks of the leading axis of ``arrays``, concatenated.
+
+    The last (or only) chunk is padded by repeating its last row and the padding is dropped from
+    the output, so every call reuses one compilation per :func:`chunk_size`. With more than one
+    chunk they are dispatched from ``threads`` threads so both CPU cores work (XLA's CPU backend
+    keeps one elementwise kernel on about one core); peak memory stays bounded by ``threads``
+    chunks, whatever the catalogue size.
     """
-    n, ny, nx = images.shape
-    bs = min(batch_size, n)
+    n = arrays[0].shape[0]
+    if n == 0:  # nothing to chunk: vmap handles the empty batch
+        return run(*arrays)
+    bs = chunk_size(n, batch_size)
+
+    def pad(a, m):
+        return a if m == bs else jnp.concatenate([a, jnp.broadcast_to(a[-1:], (bs - m,) + a.shape[1:])])
 
     def chunk(start):
-        img = images[start : start + bs]
-        m = img.shape[0]
-        if m < bs:  # pad so every chunk reuses one compilation
-            img = jnp.concatenate([img, jnp.broadcast_to(img[-1:], (bs - m, ny, nx))])
-        s = sig[start : start + bs] if per_gal else sig
-        if per_gal and m < bs:
-            s = jnp.concatenate([s, jnp.broadcast_to(s[-1:], (bs - m,) + s.shape[1:])])
-        out = jax.block_until_ready(run(img, s))
+        parts = [a[start : start + bs] for a in arrays]
+        m = parts[0].shape[0]
+        out = jax.block_until_ready(run(*(pad(a, m) for a in parts)))
         return jax.tree_util.tree_map(lambda a: np.asarray(a[:m]), out)
 
     starts = list(range(0, n, bs))
-    if len(starts) == 1:
-        chunks = [chunk(0)]
+    if len(starts) == 1 or threads <= 1:
+        chunks = [chunk(s) for s in starts]
     else:
-        with ThreadPoolExecutor(max_workers=2) as pool:
+        with ThreadPoolExecutor(max_workers=threads) as pool:
             chunks = list(pool.map(chunk, starts))
     return jax.tree_util.tree_map(lambda *a: jnp.asarray(np.concatenate(a)), *chunks)
+
+
+def _run_chunks(run, images, sig, per_gal: bool, batch_size: int):
+    """Apply a compiled runner chunk by chunk (see :func:`map_chunks`); a shared ``sig`` is closed over."""
+    if per_gal:
+        return map_chunks(run, (images, sig), batch_size)
+    return map_chunks(lambda img: run(img, sig), (images,), batch_size)
 
 
 def _check_fixed_scale(model, kwargs, image, noise_sigma, key) -> None:

@@ -341,3 +341,21 @@ def test_fast_path_rejects_what_it_cannot_fit(key):
     res = fit_map(galaxy_model, st.image.at[1].set(jnp.nan), noise_sigma=st.noise_sigma, flux=FLUX,
                   prior=EllipticityPrior(0.3), method="fast", fallback=False, nan_policy="flag")
     assert res.status_names() == ["CONVERGED", "NON_FINITE", "CONVERGED"]
+
+
+def test_chunking_pads_to_few_compiled_lengths():
+    from numpyro_shapes.fit import MIN_CHUNK, chunk_size, map_chunks
+
+    assert chunk_size(1, 4096) == MIN_CHUNK and chunk_size(MIN_CHUNK + 1, 4096) == 2 * MIN_CHUNK
+    assert chunk_size(10**6, 4096) == 4096 and chunk_size(5, 8) == 8
+    assert len({chunk_size(n, 1024) for n in range(1, 5000)}) == 6  # 32, 64, ..., 1024
+    seen = []
+
+    def run(a, b):
+        seen.append(a.shape[0])
+        return {"s": a.sum(axis=1) + b}
+
+    a = jnp.arange(70 * 3.0).reshape(70, 3)
+    out = map_chunks(run, (a, jnp.arange(70.0)), 32)
+    assert set(seen) == {32}  # the short last chunk is padded, not compiled at a new length
+    np.testing.assert_array_equal(out["s"], a.sum(axis=1) + jnp.arange(70.0))
