@@ -46,6 +46,7 @@ nav:
   - Conventions: conventions.md
   - Derivations: derivations.md
   - Shear bias: shear_bias.md
+  - Reproducing Hall & Taylor: reproduce.md
   - API reference:
       - api/index.md
       - api/render.md
@@ -55,4 +56,5 @@ nav:
       - api/bias.md
       - api/sims.md
       - api/shear.md
+      - api/reproduce.md
       - api/errors.md

@@ -47,3 +47,10 @@ def test_bias_correction_runs():
     # nu_min: the second-order term equals the first order below the 10% point
     conv = out["nu_min"]
     assert 0 < float(conv.equal) < float(conv.ten_percent)
+
+
+def test_reproduce_paper_example_reuses_the_cache(tiny_reproduction, capsys):
+    rep = _load("reproduce_paper").main("tiny", out=str(tiny_reproduction), show_progress=False)
+    assert all(s.cached for s in rep.stages)  # the session's tiny run is reused, nothing recomputed
+    printed = capsys.readouterr().out
+    assert len(rep.claims) >= 25 and printed.count("ours") == len(rep.claims)
