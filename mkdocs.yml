@@ -4,6 +4,8 @@ site_description: >-
   analytic noise-bias correction (Hall & Taylor).
 docs_dir: docs
 strict: true
+exclude_docs: |
+  reproduce/claims.md
 
 theme:
   name: material
@@ -34,6 +36,8 @@ markdown_extensions:
   - toc:
       permalink: true
   - pymdownx.superfences
+  - pymdownx.snippets:
+      check_paths: true
   - pymdownx.arithmatex:
       generic: true
 

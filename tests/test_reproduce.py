@@ -108,3 +108,16 @@ def test_reproduce_tiny_end_to_end(tiny_reproduction, capsys):
     capsys.readouterr()
     assert cli.main(["reproduce", "--tiny", "--out", str(out), "--no-progress"]) == 0
     assert capsys.readouterr().out.count("cached") == 4
+
+
+def test_console_script_is_installed_and_documents_its_options():
+    import subprocess
+    import sys
+    from importlib.metadata import entry_points
+
+    eps = {ep.name: ep.value for ep in entry_points(group="console_scripts")}
+    assert eps.get("numpyro-shapes") == "numpyro_shapes.cli:main"
+    out = subprocess.run([sys.executable, "-m", "numpyro_shapes.cli", "reproduce", "--help"],
+                         capture_output=True, text=True, check=True).stdout
+    for opt in ("--quick", "--full", "--tiny", "--out", "--seed", "--stages", "--force"):
+        assert opt in out

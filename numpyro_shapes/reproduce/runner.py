@@ -16,7 +16,7 @@ import os
 import platform
 import time
 from pathlib import Path
-from typing import NamedTuple, Sequence
+from typing import Callable, NamedTuple, Sequence
 
 import numpy as np
 
@@ -129,7 +129,7 @@ def write_claims(claims: Sequence[Claim], md: Path, csv_path: Path, *, header: s
 
 def run(out: str | os.PathLike = "reproduce_out", mode: str | Config = "quick", *, seed: int | None = None,
         stages: Sequence[str] | None = None, force: bool = False, show_progress: bool | None = None,
-        log=print) -> Report:
+        log: Callable[..., None] | None = print) -> Report:
     """Run (or reuse) every stage, then write figures, ``claims.md``, ``claims.csv`` and ``summary.json``.
 
     Args:
