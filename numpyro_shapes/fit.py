@@ -749,19 +749,20 @@ def chunk_size(n: int, batch_size: int) -> int:
     return min(b, max(MIN_CHUNK, 1 << max(int(n) - 1, 0).bit_length()))
 
 
-def map_chunks(run: Callable, arrays: tuple, batch_size: int, *, threads: int = 2):
+def map_chunks(run: Callable, arrays: tuple, batch_size: int, *, threads: int = 2, exact: bool = False):
     """``run(*chunk)`` over fixed-length chunks of the leading axis of ``arrays``, concatenated.
 
     The last (or only) chunk is padded by repeating its last row and the padding is dropped from
     the output, so every call reuses one compilation per :func:`chunk_size`. With more than one
     chunk they are dispatched from ``threads`` threads so both CPU cores work (XLA's CPU backend
     keeps one elementwise kernel on about one core); peak memory stays bounded by ``threads``
-    chunks, whatever the catalogue size.
+    chunks, whatever the catalogue size. ``exact=True`` uses ``batch_size`` itself as the chunk
+    length (one compilation for every call, however few rows).
     """
     n = arrays[0].shape[0]
     if n == 0:  # nothing to chunk: vmap handles the empty batch
         return run(*arrays)
-    bs = chunk_size(n, batch_size)
+    bs = max(int(batch_size), 1) if exact else chunk_size(n, batch_size)
 
     def pad(a, m):
         return a if m == bs else jnp.concatenate([a, jnp.broadcast_to(a[-1:], (bs - m,) + a.shape[1:])])

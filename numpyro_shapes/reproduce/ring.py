@@ -63,7 +63,7 @@ import numpy as np
 from .. import bias, shear, sims
 from ..distributions import EllipticityPrior
 from ..errors import require_x64
-from ..fit import FitStatus, fit_map
+from ..fit import FitStatus, fit_map, map_chunks
 from ..models import galaxy_model, render_mean
 from ..render import quad_order_for
 from ._common import Claim, Config, format_pm, progress, stage_key, verdict_from_interval
@@ -195,8 +195,8 @@ def bias_evaluator(prior_sigma: float | None) -> Callable[[jax.Array, jax.Array]
     ``f(e (n, 2), sigma (n,)) -> (n, 2)``: the terms of
     :func:`~numpyro_shapes.bias.noise_bias` of :func:`~numpyro_shapes.models.galaxy_model`
     (``free="e"``, ``flux=FLUX0``, the estimator's prior), exactly what
-    :func:`~numpyro_shapes.bias.correct` subtracts for these fits, but compiled once per
-    estimator (``correct`` builds a new ``jit`` per call). By flux/noise invariance, the bias
+    :func:`~numpyro_shapes.bias.correct` subtracts for these fits, compiled once per estimator
+    and called on fixed-length chunks. By flux/noise invariance, the bias
     of a galaxy of true flux $S$ and noise $\sigma_n$ is ``f(e, sigma_n * FLUX0 / S)``.
     """
     key = None if prior_sigma is None else float(prior_sigma)
@@ -213,16 +213,7 @@ def bias_evaluator(prior_sigma: float | None) -> Callable[[jax.Array, jax.Array]
 
 def _chunked(fn: Callable, e: jax.Array, s: jax.Array, chunk: int) -> np.ndarray:
     """``fn`` on rows of ``(e, s)`` in fixed-size chunks (the last padded): one compilation."""
-    n = e.shape[0]
-    out = []
-    for a in range(0, n, chunk):
-        ec, sc = e[a : a + chunk], s[a : a + chunk]
-        m = ec.shape[0]
-        if m < chunk:
-            ec = jnp.concatenate([ec, jnp.broadcast_to(ec[-1:], (chunk - m, 2))])
-            sc = jnp.concatenate([sc, jnp.broadcast_to(sc[-1:], (chunk - m,))])
-        out.append(np.asarray(fn(ec, sc))[:m])
-    return np.concatenate(out)
+    return np.asarray(map_chunks(fn, (jnp.asarray(e), jnp.asarray(s)), chunk, exact=True))
 
 
 def predicted_bias_unit(prior_sigma: float | None, *, n_angles: int = PREDICTION_ANGLES, chunk: int = 64,
