@@ -774,11 +774,15 @@ def map_chunks(run: Callable, arrays: tuple, batch_size: int, *, threads: int = 
         return jax.tree_util.tree_map(lambda a: np.asarray(a[:m]), out)
 
     starts = list(range(0, n, bs))
-    if len(starts) == 1 or threads <= 1:
-        chunks = [chunk(s) for s in starts]
-    else:
+    # The first chunk runs alone: it traces and compiles ``run``. NumPyro's effect-handler
+    # stack is one global per process, so two threads tracing a model at once corrupt each
+    # other; every later chunk has the same shape and only executes the compiled program.
+    chunks = [chunk(starts[0])]
+    if len(starts) > 1 and threads > 1:
         with ThreadPoolExecutor(max_workers=threads) as pool:
-            chunks = list(pool.map(chunk, starts))
+            chunks += list(pool.map(chunk, starts[1:]))
+    else:
+        chunks += [chunk(s) for s in starts[1:]]
     return jax.tree_util.tree_map(lambda *a: jnp.asarray(np.concatenate(a)), *chunks)
 
 

@@ -149,19 +149,19 @@ def test_one_component_fit_matches_grid(key):
     assert np.max(np.abs(np.asarray(res.params["e1"]) - best)) < 1e-6
 
 
-def test_no_failures_at_nu10_and_nu20():
-    """Paper setup, MLE and MAP: none of 200 (nu=10) or 100 (nu=20) stamps fails."""
-    for nu, n in ((10.0, 200), (20.0, 100)):
-        st = sims.noisy_stamps(jax.random.PRNGKey(int(nu)), jnp.tile(E_REF, (n, 1)), snr=nu)
-        for prior in (None, EllipticityPrior(0.3)):
-            res = fit_map(galaxy_model, st.image, noise_sigma=st.noise_sigma, flux=FLUX, prior=prior, batch_size=100)
-            counts = res.status_counts()
-            failed = counts["MAX_ITERATIONS"] + counts["NOT_A_MAXIMUM"] + counts["NON_FINITE"]
-            assert failed == 0, counts
-            if prior is not None or nu >= 20:
-                assert counts["CONVERGED"] == n, counts
-            if nu >= 20:
-                _assert_fast_path_matches(res, st.image, st.noise_sigma, flux=FLUX, prior=prior, batch_size=100)
+@pytest.mark.parametrize("nu, n, prior", [(10.0, 200, None), (10.0, 200, EllipticityPrior(0.3)), (20.0, 100, None), (20.0, 100, EllipticityPrior(0.3))], ids=["nu10-mle", "nu10-map", "nu20-mle", "nu20-map"])
+def test_no_failures_at_nu10_and_nu20(nu, n, prior):
+    """Paper setup, MLE and MAP: none of 200 (nu=10) or 100 (nu=20) stamps fails. One S/N and
+    estimator per test, so pytest-xdist spreads them over the cores."""
+    st = sims.noisy_stamps(jax.random.PRNGKey(int(nu)), jnp.tile(E_REF, (n, 1)), snr=nu)
+    res = fit_map(galaxy_model, st.image, noise_sigma=st.noise_sigma, flux=FLUX, prior=prior, batch_size=100)
+    counts = res.status_counts()
+    failed = counts["MAX_ITERATIONS"] + counts["NOT_A_MAXIMUM"] + counts["NON_FINITE"]
+    assert failed == 0, counts
+    if prior is not None or nu >= 20:
+        assert counts["CONVERGED"] == n, counts
+    if nu >= 20:
+        _assert_fast_path_matches(res, st.image, st.noise_sigma, flux=FLUX, prior=prior, batch_size=100)
 
 
 def _assert_fast_path_matches(robust, images, noise_sigma, atol=1e-8, **kw):
@@ -178,15 +178,16 @@ def _assert_fast_path_matches(robust, images, noise_sigma, atol=1e-8, **kw):
 
 
 @pytest.mark.slow
-def test_failure_rate_below_one_in_a_thousand_at_nu10():
+@pytest.mark.parametrize("prior", [None, EllipticityPrior(0.3)], ids=["MLE", "MAP"])
+def test_failure_rate_below_one_in_a_thousand_at_nu10(prior):
+    """10^4 paper stamps at S/N 10 through the production path (fast, robust fallback)."""
     n = 10000
     st = sims.noisy_stamps(jax.random.PRNGKey(99), jnp.tile(E_REF, (n, 1)), snr=10.0)
-    for prior in (None, EllipticityPrior(0.3)):
-        res = fit_map(galaxy_model, st.image, noise_sigma=st.noise_sigma, flux=FLUX, prior=prior)
-        c = res.status_counts()
-        assert c["MAX_ITERATIONS"] + c["NOT_A_MAXIMUM"] + c["NON_FINITE"] < n / 1000, c
-        if prior is not None:
-            assert c["ON_BOUNDARY"] == 0, c
+    res = fit_map(galaxy_model, st.image, noise_sigma=st.noise_sigma, flux=FLUX, prior=prior, method="fast")
+    c = res.status_counts()
+    assert c["MAX_ITERATIONS"] + c["NOT_A_MAXIMUM"] + c["NON_FINITE"] < n / 1000, c
+    if prior is not None:
+        assert c["ON_BOUNDARY"] == 0, c
 
 
 def test_six_parameter_fit_pulls_have_unit_variance(key):

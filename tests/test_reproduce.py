@@ -87,6 +87,7 @@ def test_full_mode_uses_the_papers_sample_sizes():
     assert full.n_at(full.ellipticity_per_snr2, 20.0) == 400_000
 
 
+@pytest.mark.xdist_group("tiny_reproduction")  # one worker builds the session fixture
 def test_reproduce_tiny_end_to_end(tiny_reproduction, capsys):
     out = tiny_reproduction
     figs = sorted(p.name for p in (out / "figures").glob("*.png"))
