@@ -4,6 +4,7 @@ import importlib.util
 import pathlib
 
 import numpy as np
+import pytest
 
 EXAMPLES = pathlib.Path(__file__).resolve().parents[1] / "examples"
 
@@ -49,8 +50,17 @@ def test_bias_correction_runs():
     assert 0 < float(conv.equal) < float(conv.ten_percent)
 
 
+@pytest.mark.xdist_group("tiny_reproduction")  # one worker builds the session fixture
 def test_reproduce_paper_example_reuses_the_cache(tiny_reproduction, capsys):
     rep = _load("reproduce_paper").main("tiny", out=str(tiny_reproduction), show_progress=False)
     assert all(s.cached for s in rep.stages)  # the session's tiny run is reused, nothing recomputed
     printed = capsys.readouterr().out
     assert len(rep.claims) >= 25 and printed.count("ours") == len(rep.claims)
+
+
+def test_posterior_vs_map_runs():
+    out = _load("posterior_vs_map").main(n=4, snr=15.0, num_samples=150)
+    t = out["check"].table.set_index("check")
+    assert out["nuts"]["posterior"]["e"].shape == (2, 150, 4, 2)
+    assert t.loc["mode", "passed"] and t.loc["mode", "value"] < 1e-4  # the MAP is the posterior's mode
+    assert np.all(np.isfinite(out["laplace_is"]["diagnostics"]["pareto_k"].values))
