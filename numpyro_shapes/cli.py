@@ -3,6 +3,9 @@
     numpyro-shapes reproduce                 # --quick: every figure and the claims table, ≤ 3 min
     numpyro-shapes reproduce --full          # the paper's sample sizes (1000·ν² stamps per S/N)
     numpyro-shapes reproduce --out DIR --seed 1 --stages analytic ring --force
+    numpyro-shapes fit stamps.fits shapes.parquet          # MAP + MLE, first-order corrected, one row per object
+    numpyro-shapes fit stamps.npz shapes.fits --dask 4     # chunks on a local Dask cluster of 4 workers
+    numpyro-shapes fit stamps.fits out.parquet --scheduler tcp://host:8786 --chunk-size 4096
 """
 
 from __future__ import annotations
@@ -36,6 +39,34 @@ def build_parser() -> argparse.ArgumentParser:
     rp.add_argument("--stages", nargs="+", choices=tuple(STAGES), default=None, help="run only these stages")
     rp.add_argument("--force", action="store_true", help="recompute stages even if cached")
     rp.add_argument("--no-progress", action="store_true", help="no progress bars")
+
+    fp = sub.add_parser("fit", help="fit a file of postage stamps: one table row per object (MAP/MLE, bias-corrected)",
+                        description="Fit every stamp of INPUT (FITS cube with a NOISE or WEIGHT extension, .npz or zarr) "
+                                    "with the MAP and/or MLE, apply the first-order noise-bias correction and write one "
+                                    "row per object to OUTPUT (.parquet or .fits). Chunks are written as they finish to "
+                                    "OUTPUT.parts/, so a killed run restarted with the same command finishes the rest.")
+    fp.add_argument("input", help="stamp file: .fits (IMAGES cube + NOISE/WEIGHT [+ META table]), .npz or .zarr")
+    fp.add_argument("output", help="output table: .parquet or .fits")
+    fp.add_argument("--meta", default=None, help="per-object metadata table (.parquet or FITS) with n rows; its 'id' column names the rows")
+    fp.add_argument("--estimators", default="map,mle", help="comma-separated subset of map,mle (default map,mle)")
+    fp.add_argument("--free", default="e", help="free parameters: e plus any of size,flux,centroid (default e)")
+    fp.add_argument("--sigma-e", type=float, default=0.3, help="width of the MAP's ellipticity prior (default 0.3)")
+    fp.add_argument("--size", type=float, default=1.2, help="fixed scale length r in pixels, and the S/N reference's (default 1.2)")
+    bright = fp.add_mutually_exclusive_group()
+    bright.add_argument("--peak", type=float, default=None, help="fixed peak surface brightness I0; flux follows e (default 1)")
+    bright.add_argument("--flux", type=float, default=None, help="fixed total flux instead of --peak")
+    fp.add_argument("--method", choices=("fast", "robust"), default="fast", help="fit_map method (default fast, robust fallback)")
+    fp.add_argument("--chunk-size", type=int, default=1024, help="objects per chunk: unit of work, resume and memory (default 1024)")
+    fp.add_argument("--seed", type=int, default=0, help="seed of the fixed PRNG key (default 0)")
+    where = fp.add_mutually_exclusive_group()
+    where.add_argument("--scheduler", default=None, metavar="ADDRESS", help="run chunks on this dask.distributed scheduler")
+    where.add_argument("--dask", type=int, default=None, metavar="N", help="run chunks on a local Dask cluster of N worker processes")
+    fp.add_argument("--compile-cache", default=None, metavar="DIR", help="JAX persistent compilation cache folder (shared by workers)")
+    fp.add_argument("--parts-dir", default=None, help="folder for the per-chunk part files (default OUTPUT.parts)")
+    fp.add_argument("--keep-parts", action="store_true", help="keep the part files after assembling OUTPUT")
+    fp.add_argument("--no-resume", action="store_true", help="refuse to continue from existing part files")
+    fp.add_argument("--overwrite", action="store_true", help="replace OUTPUT and discard existing part files")
+    fp.add_argument("--no-progress", action="store_true", help="no progress bar")
     return ap
 
 
@@ -56,6 +87,26 @@ def main(argv: Sequence[str] | None = None) -> int:
             counts[c.verdict] = counts.get(c.verdict, 0) + 1
         print(f"claims: {report.claims_md}  ({', '.join(f'{n} {v}' for v, n in counts.items())})")
         print(f"figures: {report.out / 'figures'}")
+        return 0
+    if args.command == "fit":
+        from .catalogue import run_catalogue
+        from .errors import ShapesError
+
+        try:
+            summary = run_catalogue(
+                args.input, args.output, meta=args.meta, estimators=args.estimators, free=args.free,
+                sigma_e=args.sigma_e, size=args.size, peak=args.peak, flux=args.flux, method=args.method,
+                chunk_size=args.chunk_size, seed=args.seed, scheduler=args.scheduler, dask_workers=args.dask,
+                resume=not args.no_resume, overwrite=args.overwrite, keep_parts=args.keep_parts,
+                parts_dir=args.parts_dir, compile_cache=args.compile_cache, progress=False if args.no_progress else None,
+            )
+        except ShapesError as err:
+            print(f"numpyro-shapes fit: error: {err}", file=sys.stderr)
+            return 2
+        print(f"wrote {summary.output}: {summary.n_objects} objects in {summary.n_chunks} chunks "
+              f"({summary.chunks_computed} computed, {summary.chunks_reused} reused) in {summary.wall_s:.1f} s")
+        for est, counts in summary.status_counts.items():
+            print(f"  {est}: " + ", ".join(f"{k} {v}" for k, v in counts.items() if v))
         return 0
     return 2  # pragma: no cover (argparse requires a command)
 
