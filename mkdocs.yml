@@ -51,6 +51,8 @@ nav:
   - Derivations: derivations.md
   - Shear bias: shear_bias.md
   - Reproducing Hall & Taylor: reproduce.md
+  - Posterior vs MAP: posterior.md
+  - Running on a survey: survey.md
   - API reference:
       - api/index.md
       - api/render.md
@@ -60,5 +62,7 @@ nav:
       - api/bias.md
       - api/sims.md
       - api/shear.md
+      - api/posterior.md
+      - api/catalogue.md
       - api/reproduce.md
       - api/errors.md
