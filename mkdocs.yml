@@ -52,6 +52,7 @@ nav:
   - Shear bias: shear_bias.md
   - Reproducing Hall & Taylor: reproduce.md
   - Posterior vs MAP: posterior.md
+  - Hierarchical shear: hierarchical.md
   - Running on a survey: survey.md
   - API reference:
       - api/index.md
@@ -63,6 +64,7 @@ nav:
       - api/sims.md
       - api/shear.md
       - api/posterior.md
+      - api/hierarchical.md
       - api/catalogue.md
       - api/reproduce.md
       - api/errors.md

@@ -7,7 +7,7 @@ Importing the package changes no global JAX setting. Derivative-based results ne
 call ``jax.config.update("jax_enable_x64", True)`` first.
 """
 
-from . import bias, distributions, errors, fit, models, posterior, render, shear, sims
+from . import bias, distributions, errors, fit, hierarchical, models, posterior, render, shear, sims
 from .bias import (
     SecondOrderTerms,
     continuum_galaxy_model,
@@ -38,6 +38,7 @@ __all__ = [
     "distributions",
     "errors",
     "fit",
+    "hierarchical",
     "models",
     "posterior",
     "render",

@@ -1,9 +1,43 @@
-"""Test configuration: float64 everywhere (the bias engine and the GalSim oracle need it)."""
+"""Test configuration: float64 everywhere (the bias engine and the GalSim oracle need it), and
+one persistent XLA compilation cache shared by the pytest-xdist workers of a run.
+
+The cache lives in a temporary folder made by the controller for this run only (removed when
+the run ends), so it never carries anything from one run to the next; inside a run a function
+compiled by one worker (the same model, shapes and settings) is loaded by the other instead of
+being compiled again. ``NUMPYRO_SHAPES_TEST_JAX_CACHE=0`` switches it off.
+"""
+
+import os
+import shutil
+import tempfile
 
 import jax
 import pytest
 
 jax.config.update("jax_enable_x64", True)
+
+_CACHE_ENV = "NUMPYRO_SHAPES_TEST_JAX_CACHE_DIR"
+
+
+def pytest_configure(config):
+    if os.environ.get("NUMPYRO_SHAPES_TEST_JAX_CACHE", "1") == "0":
+        return
+    if not hasattr(config, "workerinput") and _CACHE_ENV not in os.environ:
+        # the controller (or a single process): a fresh folder, inherited by the workers it spawns
+        path = tempfile.mkdtemp(prefix="numpyro_shapes_jax_cache_")
+        os.environ[_CACHE_ENV] = path
+        config._numpyro_shapes_cache = path
+    path = os.environ.get(_CACHE_ENV)
+    if path:
+        jax.config.update("jax_compilation_cache_dir", path)
+        jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
+
+
+def pytest_unconfigure(config):
+    path = getattr(config, "_numpyro_shapes_cache", None)
+    if path:
+        shutil.rmtree(path, ignore_errors=True)
+        os.environ.pop(_CACHE_ENV, None)
 
 
 @pytest.fixture

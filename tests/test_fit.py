@@ -151,10 +151,13 @@ def test_one_component_fit_matches_grid(key):
 
 @pytest.mark.parametrize("nu, n, prior", [(10.0, 200, None), (10.0, 200, EllipticityPrior(0.3)), (20.0, 100, None), (20.0, 100, EllipticityPrior(0.3))], ids=["nu10-mle", "nu10-map", "nu20-mle", "nu20-map"])
 def test_no_failures_at_nu10_and_nu20(nu, n, prior):
-    """Paper setup, MLE and MAP: none of 200 (nu=10) or 100 (nu=20) stamps fails. One S/N and
-    estimator per test, so pytest-xdist spreads them over the cores."""
+    """Paper setup, MLE and MAP: none of 200 (nu=10) or 100 (nu=20) stamps fails. At nu = 10
+    the production path (``method="fast"`` with its robust fallback; the robust path alone is
+    checked at nu = 10 by the brute-force grid test), at nu = 20 the robust path, which the
+    fast path must then match. One S/N and estimator per test, so pytest-xdist spreads them."""
     st = sims.noisy_stamps(jax.random.PRNGKey(int(nu)), jnp.tile(E_REF, (n, 1)), snr=nu)
-    res = fit_map(galaxy_model, st.image, noise_sigma=st.noise_sigma, flux=FLUX, prior=prior, batch_size=100)
+    method = "fast" if nu < 20 else "robust"
+    res = fit_map(galaxy_model, st.image, noise_sigma=st.noise_sigma, flux=FLUX, prior=prior, batch_size=100, method=method)
     counts = res.status_counts()
     failed = counts["MAX_ITERATIONS"] + counts["NOT_A_MAXIMUM"] + counts["NON_FINITE"]
     assert failed == 0, counts

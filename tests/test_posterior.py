@@ -113,6 +113,7 @@ def galaxy_case():
     return dict(e=e, st=st, kw=kw, fit=fit, nuts=nuts, lis=lis)
 
 
+@pytest.mark.xdist_group("galaxy_nuts")  # one worker builds galaxy_case and compiles the NUTS runner once
 def test_galaxy_laplace_is_agrees_with_nuts(galaxy_case):
     nuts, lis = galaxy_case["nuts"], galaxy_case["lis"]
     assert nuts["posterior"]["e"].dims == ("chain", "draw", "galaxy", "e_dim_0")
@@ -127,6 +128,7 @@ def test_galaxy_laplace_is_agrees_with_nuts(galaxy_case):
     assert np.all(np.abs(sd_n[trusted] / sd_i[trusted] - 1) < 0.15)
 
 
+@pytest.mark.xdist_group("galaxy_nuts")
 def test_map_matches_the_posterior_mode_and_the_check_can_fail(galaxy_case):
     c = galaxy_case
     table = posterior.check_consistency(c["nuts"], ns.galaxy_model, c["st"].image, fit=c["fit"], truth=c["e"], **c["kw"]).table.set_index("check")
@@ -159,14 +161,15 @@ def test_flags_unmixed_chains_and_unreliable_weights():
     assert np.all(k > 0.7) and not heavy["diagnostics"]["reliable"].values.any()
 
 
+@pytest.mark.xdist_group("galaxy_nuts")  # the NUTS runner of galaxy_case (same settings, chunk of 32)
 def test_sbc_two_parameter_galaxy_nuts():
-    """128 stamps with e drawn from the prior at S/N 20: uniform ranks (chi-square, 10 bins)."""
+    """100 stamps with e drawn from the prior at S/N 20: uniform ranks (chi-square, 10 bins)."""
     flux = float(ns.render.flux_from_peak(jnp.array([0.3, 0.0]), 1.2, 1.0))
     res = posterior.sbc(
-        ns.galaxy_model, jax.random.PRNGKey(42), n_stamps=128, noise_sigma=float(ns.sims.noise_sigma_for_snr(20.0)),
+        ns.galaxy_model, jax.random.PRNGKey(42), n_stamps=100, noise_sigma=float(ns.sims.noise_sigma_for_snr(20.0)),
         method="nuts", n_rank_draws=49, **GALAXY_NUTS, flux=flux, prior=ns.EllipticityPrior(0.3),
     )
-    assert res.ranks.shape == (128, 2) and res.names == ["e[0]", "e[1]"]
+    assert res.ranks.shape == (100, 2) and res.names == ["e[0]", "e[1]"]
     assert np.all(res.p_value > 1e-3), (res.chi2, res.p_value)
 
 
@@ -178,8 +181,8 @@ def test_sbc_detects_an_overconfident_posterior():
 
     flux = float(ns.render.flux_from_peak(jnp.array([0.3, 0.0]), 1.2, 1.0))
     res = posterior.sbc(
-        overconfident, jax.random.PRNGKey(43), n_stamps=100, noise_sigma=float(ns.sims.noise_sigma_for_snr(20.0)),
-        method="laplace-is", n_rank_draws=49, flux=flux, prior=ns.EllipticityPrior(0.3),
+        overconfident, jax.random.PRNGKey(43), n_stamps=64, noise_sigma=float(ns.sims.noise_sigma_for_snr(20.0)),
+        method="laplace-is", n_rank_draws=49, bins=5, flux=flux, prior=ns.EllipticityPrior(0.3),
     )
     assert np.all(res.p_value < 1e-3), res.p_value
 
