@@ -181,8 +181,8 @@ def test_sbc_detects_an_overconfident_posterior():
 
     flux = float(ns.render.flux_from_peak(jnp.array([0.3, 0.0]), 1.2, 1.0))
     res = posterior.sbc(
-        overconfident, jax.random.PRNGKey(43), n_stamps=64, noise_sigma=float(ns.sims.noise_sigma_for_snr(20.0)),
-        method="laplace-is", n_rank_draws=49, bins=5, flux=flux, prior=ns.EllipticityPrior(0.3),
+        overconfident, jax.random.PRNGKey(43), n_stamps=100, noise_sigma=float(ns.sims.noise_sigma_for_snr(20.0)),
+        method="laplace-is", n_rank_draws=49, flux=flux, prior=ns.EllipticityPrior(0.3),
     )
     assert np.all(res.p_value < 1e-3), res.p_value
 
