@@ -500,11 +500,11 @@ def sample(
         settings = dict(num_draws=int(num_draws), df=float(df), scale=float(scale))
     run = _sampler(method, model, model_kwargs, settings, flat)
     bs = 32 if batch_size is None else int(batch_size)
-    # NUTS chunks run one after the other: two NUTS programs (nested while loops, vmapped)
-    # executing at once from two threads wedged XLA's CPU thread pool (jax 0.10.2: both threads
-    # parked in block_until_ready for good, seen in a 128-stamp SBC run). laplace-is has no
-    # loops and keeps both cores busy with two threads.
-    threads = 1 if method == "nuts" else 2
+    # Chunks run one after the other: the same sampler program executing at once from two
+    # threads wedged XLA's CPU runtime for good (jax 0.10.2, reproducibly on the 6-parameter
+    # model with laplace-is, 256 stamps: both threads parked in block_until_ready at 13 % CPU,
+    # with or without --xla_cpu_multi_thread_eigen=false).
+    threads = 1
     out = map_chunks(lambda *a: run(*a, key), (imgs, sig, fit.flat, fit.hessian, jnp.arange(n)), bs, threads=threads)
     out = {k: np.asarray(v) for k, v in out.items()}
     return _assemble(method, flat, fit, out, r_hat_max=r_hat_max, ess_min=ess_min, k_max=k_max, num_chains=int(num_chains), model_kwargs=model_kwargs)
