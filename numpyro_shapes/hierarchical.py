@@ -82,7 +82,7 @@ from .errors import (
     require_x64,
 )
 from .models import galaxy_model
-from .posterior import to_arviz
+from .posterior import ellipticity_draws, to_arviz
 from .shear import lens, lensed_log_prob
 
 __all__ = [
@@ -192,8 +192,6 @@ def interim_samples(samples: Any, interim_prior: Any, *, log_weights: Array | No
     if _is_arviz(samples):
         if log_weights is not None:
             raise ShapesValueError("log_weights must not be given with ArviZ input: the weights are read from it")
-        from .posterior import ellipticity_draws
-
         samples, log_weights = ellipticity_draws(samples)
     e = np.asarray(samples, dtype=np.float64)
     if e.ndim != 3 or e.shape[-1] != 2 or e.shape[0] < 1 or e.shape[1] < 1:
