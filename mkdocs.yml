@@ -53,6 +53,7 @@ nav:
   - Reproducing Hall & Taylor: reproduce.md
   - Posterior vs MAP: posterior.md
   - Hierarchical shear: hierarchical.md
+  - Beyond the paper: beyond_paper.md
   - Running on a survey: survey.md
   - API reference:
       - api/index.md

@@ -1,4 +1,5 @@
-"""Noise-bias correction of MAP shapes (the paper's post-processing transform), first and second order.
+"""Noise-bias correction of MAP shapes (the paper's post-processing transform), first and second order
+(1-D as in the paper, and 2-D with the multivariate second order).
 
 Run: python examples/bias_correction.py [n_galaxies]
 """
@@ -41,7 +42,15 @@ def main(n: int = 8, snr: float = 20.0) -> dict:
           f"b1[b1] {float(second.bias_on_bias_total):.3e} (at the truth)")
     print(f"  nu_min = {float(conv.equal):.1f} (second order = first order), {float(conv.ten_percent):.1f} (10%)")
     print(f"  mean raw {float(jnp.nanmean(cor2.raw)):.4f}, second-order corrected {float(jnp.nanmean(cor2.estimate)):.4f}")
-    return {"fit": fit, "corrected": cor, "at_truth": at_truth, "corrected_order2": cor2, "second_at_truth": second, "nu_min": conv}
+
+    # beyond the paper: the same transform with both components free (multivariate second order)
+    cor2_2d = ns.correct(fit, order=2)
+    mv = ns.bias.multivariate_second_order(ns.galaxy_model, {"e": e_true}, noise_sigma=stamps.noise_sigma, flux=flux,
+                                           prior=ns.EllipticityPrior(0.3))
+    print(f"2-D MAP at the truth: b1 {mv.first_total}, b2 {mv.second_total}, b1[b1] {mv.bias_on_bias_total}")
+    print(f"  mean second-order corrected {jnp.nanmean(cor2_2d.estimate, 0)}")
+    return {"fit": fit, "corrected": cor, "at_truth": at_truth, "corrected_order2": cor2, "second_at_truth": second,
+            "nu_min": conv, "corrected_order2_2d": cor2_2d, "multivariate_at_truth": mv}
 
 
 if __name__ == "__main__":

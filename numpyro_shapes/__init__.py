@@ -7,13 +7,15 @@ Importing the package changes no global JAX setting. Derivative-based results ne
 call ``jax.config.update("jax_enable_x64", True)`` first.
 """
 
-from . import bias, distributions, errors, fit, hierarchical, models, posterior, render, shear, sims
+from . import bias, distributions, errors, expansion, fit, hierarchical, models, posterior, render, shear, sims
 from .bias import (
+    MultivariateSecondOrder,
     SecondOrderTerms,
     continuum_galaxy_model,
     correct,
     correct_global,
     global_bias,
+    multivariate_second_order,
     noise_bias,
     nu_min,
     second_order_bias,
@@ -30,6 +32,8 @@ __all__ = [
     "noise_bias",
     "second_order_bias",
     "SecondOrderTerms",
+    "multivariate_second_order",
+    "MultivariateSecondOrder",
     "nu_min",
     "correct",
     "global_bias",
@@ -37,6 +41,7 @@ __all__ = [
     "continuum_galaxy_model",
     "distributions",
     "errors",
+    "expansion",
     "fit",
     "hierarchical",
     "models",

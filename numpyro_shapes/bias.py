@@ -71,6 +71,7 @@ from jax.flatten_util import ravel_pytree
 from numpyro import handlers
 
 from .distributions import UniformDisk
+from .expansion import expected_mode_series, n_distinct_multi_indices
 from .errors import ShapesValueError, check_positive, require_x64
 from .fit import MapFit, _freeze, gaussian_observation, map_chunks
 from .models import FREE_CHOICES
@@ -95,6 +96,10 @@ __all__ = [
     "first_order_gaussian",
     "pixel_sums",
     "second_order_gaussian",
+    "MultivariateSecondOrder",
+    "multivariate_second_order",
+    "second_order_expansion",
+    "cox_snell",
 ]
 
 
@@ -180,6 +185,40 @@ class SecondOrderTerms(NamedTuple):
         return self.first_total + self.residual_first_corrected
 
 
+class MultivariateSecondOrder(NamedTuple):
+    r"""Bias terms of the mode through $O(\nu^{-4})$ for any number $k$ of free parameters.
+
+    The multivariate generalisation of :class:`SecondOrderTerms` (same names, ``(k,)`` arrays
+    in the flattened parameter order; it equals that class's terms when $k = 1$). From
+    :func:`second_order_expansion`: $\mathbb E\,\hat\theta - \theta = b^{(1)} + b^{(1)}_p
+    + b^{(2)} + b^{(2)}_p + O(\nu^{-6})$ and $\mathbb E\, b(\hat\theta) = b + b^{(1)}[b^{(1)}]
+    + b^{(1)}[b^{(1)}]_p + O(\nu^{-6})$ for $b = b^{(1)} + b^{(1)}_p$.
+
+    Attributes:
+        first_order: $b^{(1)}$, the Cox–Snell bias of the MLE.
+        prior: $b^{(1)}_p = F^{-1}\nabla L_p$.
+        intrinsic: $b^{(2)}$, the MLE's intrinsic second-order bias.
+        intrinsic_prior: $b^{(2)}_p$, what the prior adds to it for the MAP.
+        bias_on_bias: $b^{(1)}[b^{(1)}] = \nabla b^{(1)}\, b^{(1)} + \tfrac12 \nabla^2 b^{(1)} : F^{-1}$.
+        bias_on_bias_prior: the same for $b^{(1)} + b^{(1)}_p$, minus the noise part.
+        fisher: ``(k, k)`` $F$.
+    """
+
+    first_order: jax.Array
+    prior: jax.Array
+    intrinsic: jax.Array
+    intrinsic_prior: jax.Array
+    bias_on_bias: jax.Array
+    bias_on_bias_prior: jax.Array
+    fisher: jax.Array
+
+    first_total = SecondOrderTerms.first_total
+    second_total = SecondOrderTerms.second_total
+    bias_on_bias_total = SecondOrderTerms.bias_on_bias_total
+    residual_first_corrected = SecondOrderTerms.residual_first_corrected
+    correction = SecondOrderTerms.correction
+
+
 # --------------------------------------------------------------------------------------
 # Reading the model
 # --------------------------------------------------------------------------------------
@@ -201,22 +240,75 @@ def _latent_names(tr, obs_site):
 class _View(NamedTuple):
     """The model as functions of its flattened latent parameters (closures; one configuration)."""
 
-    mean: Callable  # flat -> (P,) mean of the observation site
-    weight: jax.Array  # (P,) mask / sigma^2
+    mean: Callable  # flat -> (P,) mean of the observation site (whitened for correlated noise)
+    weight: jax.Array  # (P,) mask / sigma^2 (ones after whitening; 1/mu0 for Poisson)
     log_prior: Callable  # flat -> sum of the latent sites' log densities
+    noise: str = "gaussian"  # "gaussian" (independent or whitened) or "poisson"
+    loglik: Callable | None = None  # (flat, d) -> log likelihood, for the Cox-Snell route
+    variance: jax.Array | None = None  # (P,) Var d_p at the parameter
+
+
+def _unwrap_plain(fn):
+    """Strip ``Independent`` / ``ExpandedDistribution`` wrappers (no mask) from a site's distribution."""
+    while isinstance(fn, (dist.Independent, dist.ExpandedDistribution)):
+        fn = fn.base_dist
+    return fn
+
+
+def _noise_kind(model, params, obs_site, kwargs) -> str:
+    """``"gaussian"`` (Normal, masked or not), ``"correlated"`` (MultivariateNormal) or ``"poisson"``."""
+    tr = _trace(model, params, **kwargs)
+    if obs_site not in tr:
+        raise ShapesValueError(f"model has no site {obs_site!r}; sites: {sorted(tr)}")
+    fn = _unwrap_plain(tr[obs_site]["fn"])
+    if isinstance(fn, dist.MultivariateNormal):
+        return "correlated"
+    if isinstance(fn, dist.Poisson):
+        return "poisson"
+    return "gaussian"  # observation_site raises a typed error for anything else
 
 
 def _view(model, latent, unravel, flat0, obs_site, kwargs) -> _View:
+    def log_prior(tf):
+        t = _trace(model, unravel(tf), **kwargs)
+        return sum(jnp.sum(t[k]["fn"].log_prob(t[k]["value"])) for k in latent)
+
+    def site(tf):
+        return _unwrap_plain(_trace(model, unravel(tf), **kwargs)[obs_site]["fn"])
+
+    kind = _noise_kind(model, unravel(flat0), obs_site, kwargs)
+    if kind == "correlated":
+        # d ~ N(mu, L L^T): L^{-1} d ~ N(L^{-1} mu, I), so the whitened mean with unit weights is
+        # the same likelihood with independent pixels; every Gaussian formula applies unchanged
+        tril = site(flat0).scale_tril
+
+        def whitened(tf):
+            return jax.scipy.linalg.solve_triangular(tril, site(tf).loc, lower=True).ravel()
+
+        return _View(whitened, jnp.ones(tril.shape[-1]), log_prior)
+    if kind == "poisson":
+        mu0 = site(flat0).rate.ravel()
+
+        def rate(tf):
+            return site(tf).rate.ravel()
+
+        def loglik(tf, d):  # Poisson, up to the d-only term: affine in d
+            return jnp.sum(d * jnp.log(rate(tf)) - rate(tf))
+
+        return _View(rate, 1.0 / mu0, log_prior, "poisson", loglik, mu0)
+
     _, scale, w, _ = observation_site(model, unravel(flat0), obs_site, **kwargs)
 
     def mean(tf):
         return observation_site(model, unravel(tf), obs_site, **kwargs)[0].ravel()
 
-    def log_prior(tf):
-        t = _trace(model, unravel(tf), **kwargs)
-        return sum(jnp.sum(t[k]["fn"].log_prob(t[k]["value"])) for k in latent)
+    weight = (w / scale**2).ravel()
 
-    return _View(mean, (w / scale**2).ravel(), log_prior)
+    def gaussian_loglik(tf, d):
+        return -0.5 * jnp.sum(weight * (d - mean(tf)) ** 2)
+
+    variance = jnp.where(weight > 0, 1.0 / jnp.where(weight > 0, weight, 1.0), 0.0)
+    return _View(mean, weight, log_prior, "gaussian", gaussian_loglik, variance)
 
 
 def _taylor(f: Callable, t0: jax.Array, order: int) -> jax.Array:
@@ -239,32 +331,60 @@ def _taylor(f: Callable, t0: jax.Array, order: int) -> jax.Array:
     return jnp.stack(out)
 
 
+def cox_snell(loglik: Callable, flat0: jax.Array, mu0: jax.Array, variance: jax.Array) -> tuple[jax.Array, jax.Array]:
+    r"""Multivariate Cox–Snell bias $b_i = \tfrac12 F^{-1}_{ij}F^{-1}_{km}(K_{jkm} + 2J_{k,jm})$ from a log likelihood.
+
+    For a likelihood that is affine in the data $d$ (Gaussian with known covariance, Poisson,
+    any exponential family in its natural statistic) with independent pixels,
+    $F = -\partial^2 L$ and $K = \partial^3 L$ at $d = \mathbb E d = \mu$ exactly, and
+    $J_{k,jm} = \sum_p \mathrm{Var}(d_p)\,\partial_{d_p}\partial_k L\;\partial_{d_p}\partial^2_{jm}L$.
+
+    Args:
+        loglik: ``(theta, d) -> L``.
+        flat0: ``(k,)`` the parameter.
+        mu0: ``(P,)`` $\mathbb E d$ at ``flat0``.
+        variance: ``(P,)`` $\mathrm{Var}\,d_p$ at ``flat0`` (0 for masked pixels).
+
+    Returns:
+        tuple: ``(b, F)``.
+    """
+    fisher = -jax.hessian(loglik)(flat0, mu0)
+    k3 = jax.jacfwd(jax.jacfwd(jax.jacfwd(loglik)))(flat0, mu0)  # E d3L = d3L at d = mu
+    dk = jax.jacfwd(jax.grad(loglik, argnums=0), argnums=1)(flat0, mu0)  # (k, P)
+    djm = jax.jacfwd(jax.hessian(loglik, argnums=0), argnums=1)(flat0, mu0)  # (k, k, P)
+    jkjm = jnp.einsum("p,kp,jmp->kjm", variance, dk, djm)  # J_{k,jm}
+    finv = jnp.linalg.inv(fisher)
+    b = 0.5 * jnp.einsum("ij,km,jkm->i", finv, finv, k3 + 2.0 * jnp.transpose(jkjm, (1, 0, 2)))
+    return b, fisher
+
+
 def _first_order_core(view: _View, flat0, method: str):
-    if method == "gaussian":
+    if view.noise == "poisson" or (method == "loglik" and view.loglik is not None):
+        b, fisher = cox_snell(view.loglik, flat0, view.mean(flat0), view.variance)
+    elif method == "loglik":  # whitened correlated noise: independent unit-variance pixels
+        def loglik(tf, d):
+            return -0.5 * jnp.sum((d - view.mean(tf)) ** 2)
+
+        b, fisher = cox_snell(loglik, flat0, view.mean(flat0), view.weight)
+    else:
         jac = jax.jacfwd(view.mean)(flat0)
         hess = jax.jacfwd(jax.jacfwd(view.mean))(flat0)
         b, fisher = first_order_gaussian(jac, hess, view.weight)
-    else:
-        mu0 = view.mean(flat0)
-        weight = view.weight
-        sig2 = jnp.where(weight > 0, 1.0 / jnp.where(weight > 0, weight, 1.0), 0.0)
-
-        def loglik(tf, d):
-            return -0.5 * jnp.sum(weight * (d - view.mean(tf)) ** 2)
-
-        fisher = -jax.hessian(loglik)(flat0, mu0)
-        k3 = jax.jacfwd(jax.jacfwd(jax.jacfwd(loglik)))(flat0, mu0)  # E d3L = d3L at d = mu
-        dk = jax.jacfwd(jax.grad(loglik, argnums=0), argnums=1)(flat0, mu0)  # (k, P)
-        djm = jax.jacfwd(jax.hessian(loglik, argnums=0), argnums=1)(flat0, mu0)  # (k, k, P)
-        jkjm = jnp.einsum("p,kp,jmp->kjm", sig2, dk, djm)  # J_{k,jm}
-        finv = jnp.linalg.inv(fisher)
-        b = 0.5 * jnp.einsum("ij,km,jkm->i", finv, finv, k3 + 2.0 * jnp.transpose(jkjm, (1, 0, 2)))
     prior_shift = jnp.linalg.solve(fisher, jax.grad(view.log_prior)(flat0))
     return b, prior_shift, fisher
 
 
+def _require_gaussian(view: _View) -> None:
+    if view.noise != "gaussian":
+        raise ShapesValueError(
+            f"second-order terms need Gaussian pixel noise (Normal or MultivariateNormal observation site); "
+            f"this model's is {view.noise!r}: use noise_bias for its first-order terms"
+        )
+
+
 def _second_order_core(view: _View, flat0, method: str):
     del method
+    _require_gaussian(view)
 
     def scalar(f):
         return lambda t: f(jnp.reshape(t, (1,)))
@@ -274,7 +394,24 @@ def _second_order_core(view: _View, flat0, method: str):
     return second_order_gaussian(pixel_sums(derivs, view.weight), lp)
 
 
-_CORES = {"first": _first_order_core, "second": _second_order_core}
+def _mean_derivatives(mean: Callable, flat0: jax.Array, order: int = 4) -> tuple:
+    """``(D1, ..., D_order)``: nested forward-mode derivatives of ``mean`` (``(P,) + (k,)*m``)."""
+    out, g = [], mean
+    for _ in range(order):
+        g = jax.jacfwd(g)
+        out.append(g(flat0))
+    return tuple(out)
+
+
+def _second_mv_core(view: _View, flat0, method: str):
+    del method
+    _require_gaussian(view)
+    derivs = _mean_derivatives(view.mean, flat0)
+    lp = _mean_derivatives(view.log_prior, flat0, 3)
+    return second_order_expansion(derivs, view.weight, lp)
+
+
+_CORES = {"first": _first_order_core, "second": _second_order_core, "second_mv": _second_mv_core}
 _COMPILED: dict = {}
 _MAX_COMPILED = 64
 
@@ -304,7 +441,10 @@ def _evaluate(kind: str, model, params: dict, obs_site: str, method: str, model_
     box: dict = {}
 
     def probe(p):  # abstract trace: site names and validation, nothing compiled
-        _, _, _, tr = observation_site(model, p, obs_site, **model_kwargs)
+        if _noise_kind(model, p, obs_site, model_kwargs) == "gaussian":
+            _, _, _, tr = observation_site(model, p, obs_site, **model_kwargs)  # typed error if not Normal
+        else:
+            tr = _trace(model, p, **model_kwargs)
         box["latent"] = tuple(_latent_names(tr, obs_site))
         return 0.0
 
@@ -321,8 +461,8 @@ def _evaluate(kind: str, model, params: dict, obs_site: str, method: str, model_
         names += [k] if s == () else [f"{k}[{i}]" for i in range(int(np.prod(s)))]
     if kind == "second" and flat0.shape[0] != 1:
         raise ShapesValueError(
-            f"params: second-order terms need exactly one free scalar parameter (1-D, as in the paper); "
-            f"got {flat0.shape[0]}: {tuple(names)}"
+            f"params: second_order_bias needs exactly one free scalar parameter (1-D, as in the paper); "
+            f"got {flat0.shape[0]}: {tuple(names)} (multivariate_second_order takes any number)"
         )
 
     sigma = model_kwargs.pop("noise_sigma", None)
@@ -411,6 +551,60 @@ def second_order_gaussian(sums: PixelSums, log_prior_derivs: jax.Array = (0.0, 0
     return SecondOrderTerms(b1, l1 / f, b2, b2p, bb, bbp, f, s, jnp.stack([l1, l2, l3]))
 
 
+def second_order_expansion(derivs: tuple, weight: jax.Array, log_prior_derivs: tuple) -> MultivariateSecondOrder:
+    r"""All bias terms through $O(\nu^{-4})$ for $k$ parameters and Gaussian noise, from mean derivatives.
+
+    The intrinsic terms are the exact Gaussian expectations of the fourth-order term of the
+    mode's expansion in the noise (:mod:`numpyro_shapes.expansion`):
+    $b^{(2)} + b^{(2)}_p = \mathbb E\,\delta_4$, with $b^{(2)}$ its value without the prior. The
+    bias-on-bias is the second-order Taylor expectation of the first-order bias function at the
+    estimate, with $\mathbb E\,\delta = b + O(\nu^{-4})$ and $\mathbb E\,\delta\delta^\top = F^{-1} + O(\nu^{-4})$:
+
+    $$
+    \mathbb E\,b(\hat\theta) - b(\theta) = \partial_a b\; b_a + \tfrac12\,\partial_{ab} b\;F^{-1}_{ab} + O(\nu^{-6}),
+    $$
+
+    with $b = b^{(1)}$ (noise part) or $b^{(1)} + b^{(1)}_p$ (MAP); the derivatives of $b$ come
+    from the Taylor polynomials of $\mu$ and $L_p$ about $\theta$, which are exact to the order
+    needed. For $k = 1$ every term equals :func:`second_order_gaussian`'s closed form.
+
+    Args:
+        derivs: ``(D1, D2, D3, D4)``, $D_m = \partial^m\mu$ of shape ``(P,) + (k,)*m``.
+        weight: ``(P,)`` $1/\sigma_p^2$ (0 for masked pixels).
+        log_prior_derivs: ``(l1, l2, l3)``: gradient ``(k,)``, Hessian ``(k, k)`` and third
+            derivative ``(k, k, k)`` of $L_p$ (zeros: the MLE).
+
+    Returns:
+        :class:`MultivariateSecondOrder`.
+    """
+    d1, d2, d3, d4 = derivs
+    l1, l2, l3 = log_prior_derivs
+    series = expected_mode_series(derivs, weight, log_prior_derivs)
+
+    def first_order_at(delta):  # b^(1), b^(1) + b^(1)_p at theta + delta (Taylor polynomials)
+        jac = d1 + jnp.einsum("pab,b->pa", d2, delta) + 0.5 * jnp.einsum("pabc,b,c->pa", d3, delta, delta) + jnp.einsum("pabcd,b,c,d->pa", d4, delta, delta, delta) / 6
+        hess = d2 + jnp.einsum("pabc,c->pab", d3, delta) + 0.5 * jnp.einsum("pabcd,c,d->pab", d4, delta, delta)
+        grad_lp = l1 + l2 @ delta + 0.5 * jnp.einsum("abc,b,c->a", l3, delta, delta)
+        b, fisher = first_order_gaussian(jac, hess, weight)
+        return jnp.stack([b, b + jnp.linalg.solve(fisher, grad_lp)])
+
+    zero = jnp.zeros(d1.shape[1], dtype=d1.dtype)
+    b0 = first_order_at(zero)
+    jac_b = jax.jacfwd(first_order_at)(zero)  # (2, k, k)
+    hess_b = jax.jacfwd(jax.jacfwd(first_order_at))(zero)  # (2, k, k, k)
+    finv = jnp.linalg.inv(series.fisher)
+    bob = jnp.einsum("sia,sa->si", jac_b, b0) + 0.5 * jnp.einsum("siab,ab->si", hess_b, finv)
+    return MultivariateSecondOrder(
+        series.first_noise,
+        series.first_total - series.first_noise,
+        series.second_noise,
+        series.second_total - series.second_noise,
+        bob[0],
+        bob[1] - bob[0],
+        series.fisher,
+    )
+
+
 # --------------------------------------------------------------------------------------
 # Public entry points
 # --------------------------------------------------------------------------------------
@@ -475,6 +669,37 @@ def second_order_bias(model: Callable, params: dict, *, obs_site: str = "image",
     return terms
 
 
+def multivariate_second_order(model: Callable, params: dict, *, obs_site: str = "image", **model_kwargs: Any) -> MultivariateSecondOrder:
+    r"""Bias terms of the mode through $O(\nu^{-4})$ for a model with any number of free parameters.
+
+    Beyond the paper (whose second order is one-dimensional): the intrinsic second-order bias
+    and the bias-on-bias for every free parameter jointly (e.g. $e_1, e_2$, or $e$ with size,
+    flux and centroid), from the mode's expansion in the noise solved order by order and its
+    exact Gaussian expectation (:func:`second_order_expansion`). The mean is differentiated
+    to 4th order by nested forward mode (float64), the log prior to 3rd.
+
+    Cost: the expectation takes $D^2 + D + 1$ evaluations of the series, with
+    $D = \min(P, \#\text{multi-indices})$: $D = 14$ for two parameters, $D = P$ (100 on the
+    paper's stamps) for six.
+
+    Args:
+        model: a NumPyro model with a Gaussian observation site ``obs_site``.
+        params: ``{name: value}`` for every latent site (one galaxy).
+        obs_site: name of the observation site.
+        **model_kwargs: the model's keyword arguments (as in :func:`noise_bias`).
+
+    Returns:
+        :class:`MultivariateSecondOrder` in the flattened order of ``sorted(params)``.
+
+    Raises:
+        ShapesValueError: a latent site is missing.
+        ShapesPrecisionError: x64 is off.
+    """
+    require_x64("multivariate_second_order")
+    terms, _ = _evaluate("second_mv", model, params, obs_site, "gaussian", model_kwargs)
+    return terms
+
+
 class ConvergenceSNR(NamedTuple):
     r"""S/N below which the perturbative series stops converging (paper figs. 4 and 8).
 
@@ -532,8 +757,9 @@ class Corrected(NamedTuple):
         prior: ``(n, k)`` the prior term used (0 for the MLE).
         valid: ``(n,)`` True where the fit converged (and the correction is finite).
         names: flattened parameter names.
-        second: order 2 only: the ``(n,)``-batched :class:`SecondOrderTerms` at the estimates
-            (``None`` for order 1).
+        second: order 2 only: the ``(n,)``-batched terms at the estimates,
+            :class:`SecondOrderTerms` (one free parameter) or :class:`MultivariateSecondOrder`
+            (several); ``None`` for order 1.
     """
 
     estimate: jax.Array
@@ -546,17 +772,19 @@ class Corrected(NamedTuple):
 
 
 def _check_order(order: int, k: int) -> None:
+    del k
     if order not in (1, 2):
         raise ShapesValueError(f"order must be 1 or 2, got {order!r}")
-    if order == 2 and k != 1:
-        raise ShapesValueError(f"order=2 needs a fit with exactly one free parameter (1-D, as in the paper); this fit has {k}")
 
 
 def _terms_of_order(order: int, model, params, **kwargs):
-    """Array-only terms (vmappable): :class:`BiasTerms` without names, or :class:`SecondOrderTerms`."""
+    """Array-only terms (vmappable): :class:`BiasTerms` without names, :class:`SecondOrderTerms`
+    (one free parameter: the closed form) or :class:`MultivariateSecondOrder` (several)."""
     if order == 1:
         return noise_bias(model, params, **kwargs)._replace(names=())
-    return second_order_bias(model, params, **kwargs)
+    if sum(int(np.prod(jnp.shape(v))) for v in params.values()) == 1:
+        return second_order_bias(model, params, **kwargs)
+    return multivariate_second_order(model, params, **kwargs)
 
 
 _TERM_RUNNERS: dict = {}
@@ -579,16 +807,32 @@ def _terms_runner(spec, order: int):
     return _TERM_RUNNERS[key][1]
 
 
+#: Working-set budget (array elements) of one chunk of multivariate second-order terms.
+_EXPANSION_BUDGET = 25_000_000
+
+
+def _expansion_batch(k: int, batch_size: int) -> int:
+    r"""Chunk length for order-2 terms of ``k`` parameters: the expectation evaluates the series
+    at up to $D^2 + D + 1$ points with $k^4$-element intermediates ($D \le$ distinct multi-indices)."""
+    if k == 1:
+        return batch_size
+    d = n_distinct_multi_indices(k)
+    return int(max(1, min(batch_size, _EXPANSION_BUDGET // ((d * d + d + 1) * k**4))))
+
+
 def _batched_terms(spec, flat: jax.Array, sigma: jax.Array, order: int, batch_size: int = 4096):
     """Bias terms of ``spec``'s model at each row of ``flat`` (noise ``sigma`` per row), in chunks."""
-    return map_chunks(_terms_runner(spec, order), (jnp.asarray(flat), jnp.asarray(sigma)), batch_size)
+    flat = jnp.asarray(flat)
+    if order == 2:
+        batch_size = _expansion_batch(flat.shape[-1], batch_size)
+    return map_chunks(_terms_runner(spec, order), (flat, jnp.asarray(sigma)), batch_size)
 
 
 def correct(fit: MapFit, order: int = 1) -> Corrected:
     r"""The paper's post-processing transform, per galaxy, with the terms at the estimate.
 
     * order 1: $\hat\beta^{(1)} = \hat\beta - b^{(1)}(\hat\beta)$ (prior term included for a MAP);
-    * order 2 (one free parameter): $\hat\beta^{(2)} = \hat\beta - b^{(1)}(\hat\beta) - b^{(2)}(\hat\beta) + b^{(1)}[b^{(1)}](\hat\beta)$,
+    * order 2 (any number of free parameters): $\hat\beta^{(2)} = \hat\beta - b^{(1)}(\hat\beta) - b^{(2)}(\hat\beta) + b^{(1)}[b^{(1)}](\hat\beta)$,
       each term with its prior part for a MAP. Its bias is $O(\nu^{-6})$.
 
     The bias terms are evaluated at the estimate itself (the MLE/MAP as a proxy for the truth),
@@ -602,8 +846,7 @@ def correct(fit: MapFit, order: int = 1) -> Corrected:
         :class:`Corrected`.
 
     Raises:
-        ShapesValueError: ``order`` not 1 or 2, or ``order=2`` on a fit with more than one
-            free parameter.
+        ShapesValueError: ``order`` not 1 or 2.
         ShapesPrecisionError: x64 is off.
     """
     require_x64("correct")
@@ -613,8 +856,8 @@ def correct(fit: MapFit, order: int = 1) -> Corrected:
         b, p, second = terms.first_order, terms.prior, None
         est = fit.flat - b - p
     else:
-        b, p, second = terms.first_order[:, None], terms.prior[:, None], terms
-        est = fit.flat - terms.correction[:, None]
+        b, p, second = terms.first_order.reshape(fit.flat.shape), terms.prior.reshape(fit.flat.shape), terms
+        est = fit.flat - terms.correction.reshape(fit.flat.shape)
     valid = fit.converged & jnp.all(jnp.isfinite(est), axis=-1)
     est = jnp.where(valid[:, None], est, jnp.nan)
     return Corrected(est, fit.flat, b, p, valid, fit.spec.flat_names, second)
@@ -639,7 +882,8 @@ class GlobalBias(NamedTuple):
 def _bias_of_order(terms, order: int) -> jax.Array:
     if order == 1:
         return terms.total
-    return (terms.first_total + terms.second_total)[..., None]
+    out = terms.first_total + terms.second_total
+    return out[..., None] if isinstance(terms, SecondOrderTerms) else out
 
 
 def _average(per_sample: jax.Array, weights: jax.Array | None) -> GlobalBias:
@@ -672,7 +916,8 @@ def global_bias(
     Args:
         model: the NumPyro model.
         params: a batch of true parameters ``{name: (n, *site_shape)}``.
-        order: 1 (any number of parameters) or 2 (one free parameter).
+        order: 1 or 2 (any number of parameters; order 2 uses the closed form for one free
+            parameter and :func:`multivariate_second_order` for several).
         weights: optional ``(n,)`` non-negative weights (e.g. prior weights on a grid).
         obs_site: name of the observation site.
         **model_kwargs: the model's arguments (a single ``noise_sigma`` for the sample).
@@ -720,7 +965,7 @@ def correct_global(fit: MapFit, truth: jax.Array | None = None, *, order: int = 
             (``m == n``: paired with each galaxy's noise; else the fit's noise must be one
             value). ``None``: the bias is averaged over the valid estimates themselves, which
             brings back the bias-on-bias term at second order.
-        order: 1 or 2 (2: one free parameter).
+        order: 1 or 2.
         weights: optional ``(m,)`` weights of the truth sample.
 
     Returns:

@@ -268,7 +268,11 @@ def test_correct_flags_failed_fits(key):
     cor = correct(fit)
     assert list(np.asarray(cor.valid)) == [True, False, True]
     assert np.all(np.isnan(np.asarray(cor.estimate[1])))
-    with pytest.raises(ShapesValueError, match="order=2"):
-        correct(fit, order=2)  # second order is 1-D only
+    with pytest.raises(ShapesValueError, match="order must be 1 or 2"):
+        correct(fit, order=3)
+    cor2 = correct(fit, order=2)  # 2-D: the multivariate second order, failures flagged the same way
+    assert list(np.asarray(cor2.valid)) == [True, False, True]
+    est2 = np.asarray(cor2.estimate)
+    assert np.all(np.isnan(est2[1])) and np.all(np.isfinite(est2[[0, 2]]))
     direct = noise_bias(galaxy_model, {"e": fit.params["e"][0]}, noise_sigma=st.noise_sigma, flux=FLUX, prior=EllipticityPrior(0.3))
     np.testing.assert_allclose(cor.estimate[0], fit.flat[0] - direct.total, rtol=1e-10)

@@ -48,6 +48,10 @@ def test_bias_correction_runs():
     # nu_min: the second-order term equals the first order below the 10% point
     conv = out["nu_min"]
     assert 0 < float(conv.equal) < float(conv.ten_percent)
+    # 2-D order 2 (multivariate): the transform of the raw 2-D modes; prior terms at the truth as for order 1
+    c2d, mv = out["corrected_order2_2d"], out["multivariate_at_truth"]
+    assert c2d.estimate.shape == (3, 2) and np.all(np.asarray(c2d.valid))
+    np.testing.assert_allclose(mv.first_total, t.total, rtol=1e-10, atol=1e-15)
 
 
 @pytest.mark.xdist_group("tiny_reproduction")  # one worker builds the session fixture
