@@ -110,6 +110,7 @@ def isotropy_table(snr=20.0, e_mods=(0.3, 0.5, 0.7, 0.8, 0.9)):
 
 
 def main(argv=None):
+    global BATCH
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--cases", default="2free,6free,psf")
     ap.add_argument("--n-pairs", type=int, default=4000)
@@ -118,7 +119,6 @@ def main(argv=None):
     ap.add_argument("--out", default=None)
     ap.add_argument("--batch-size", type=int, default=BATCH, help="fit_map chunk length")
     args = ap.parse_args(argv)
-    global BATCH
     BATCH = args.batch_size
     print(f"machine: {platform.machine()} {os.cpu_count()} cores; jax {jax.__version__}; numpyro_shapes {ns.__version__}")
     snrs = [float(s) for s in args.snr.split(",")]
