@@ -118,7 +118,6 @@ def _toy_model(image=None, noise_sigma=1.0, prior=True):
     numpyro.sample("image", dist.Normal(_toy_mean(t), noise_sigma).to_event(1), obs=image)
 
 
-@jax.jit
 def _oracle(theta0):
     """E[mode] and E[b(mode)] series coefficients from the mode as a function of the noise.
 
@@ -204,8 +203,9 @@ def _oracle(theta0):
     }
 
 
-@pytest.mark.parametrize("theta0", [(0.2, -0.1), (-0.4, 0.3)])
+@pytest.mark.parametrize("theta0", [(0.2, -0.1), pytest.param((-0.4, 0.3), marks=pytest.mark.slow)])
 def test_two_parameters_match_the_implicit_function_oracle(theta0):
+    # the oracle runs eagerly: compiling its nested Taylor-mode program costs more than running it
     theta0 = jnp.asarray(theta0)
     want = _oracle(theta0)
     got = multivariate_second_order(_toy_model, {"t": theta0}, noise_sigma=1.0 / jnp.sqrt(W))
