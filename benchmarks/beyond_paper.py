@@ -14,7 +14,8 @@ Cases: ``2free`` (e1, e2 free, flux and size fixed: the MLE), ``6free`` (e, size
 centroid free, broad priors: the MAP), ``psf`` (2 free with a Gaussian PSF of width 0.5, 1, 1.5
 pixels); ``iso`` prints the first-order bias on the e1 and e2 axes with and without a free
 centroid (predictions only; S/N: the first of ``--snr``). Prints markdown tables and writes JSON
-records.
+records. ``noise``: the 1-D e1 MLE under a variance map, correlated Gaussian and Poisson noise
+(Newton on each model's own likelihood), raw and first-order corrected, vs S/N.
 
     python benchmarks/beyond_paper.py --cases 2free,6free,psf --n-pairs 4000 --out benchmarks/results/beyond_paper
 """
@@ -109,6 +110,87 @@ def isotropy_table(snr=20.0, e_mods=(0.3, 0.5, 0.7, 0.8, 0.9)):
     return "\n".join(lines)
 
 
+def noise_model_rows(snrs, n_pairs, key):
+    """1-D e1 MLE under a variance map, correlated Gaussian and Poisson noise: MC vs predictions.
+
+    Raw: mean error minus a zero-mean control variate; first-order corrected: e1 - b1(e1) per
+    stamp, with b1 from the model's own noise (noise_bias vmapped over the estimates)."""
+    import test_bias_noise_models as nm
+
+    from numpyro_shapes.bias import noise_bias, second_order_bias
+
+    lines = ["| noise | S/N | stamps | b1 + b2 (pred.) | raw (MC) | b2 - b1[b1] (pred.) | 1st-order corrected (MC) |",
+             "| --- | --- | --- | --- | --- | --- | --- |"]
+    mu0 = nm._render_e1(jnp.asarray(0.3))
+    for j, snr in enumerate(snrs):
+        sigma = float(sims.noise_sigma_for_snr(snr))
+        k = jax.random.fold_in(key, 1000 + j)
+        for kind in ("variance map", "correlated", "Poisson"):
+            if kind == "Poisson":
+                sky = 50.0
+                amp = snr * np.sqrt(sky) / float(sims.reference_norm())
+                rate0 = sky + nm._render_e1(jnp.asarray(0.3), amp)
+                n = 2 * n_pairs
+                data = jax.random.poisson(k, rate0, (n, 100)).astype(jnp.float64)
+                rate = lambda b: sky + nm._render_e1(b, amp)  # noqa: E731
+
+                def derivs(b, d):
+                    m, m1, m2 = nm._derivs(rate, b)
+                    return jnp.sum((d / m - 1) * m1), jnp.sum((d / m - 1) * m2 - d * m1**2 / m**2)
+
+                e1 = np.asarray(nm._newton(derivs, data))
+                _, m1, _ = nm._derivs(rate, jnp.asarray(0.3))
+                cv = np.asarray((data - rate0) @ (m1 / rate0)) / float(jnp.sum(m1**2 / rate0))
+                b_at = jax.jit(jax.vmap(lambda b: noise_bias(nm._poisson_model, {"e1": b}, amp=amp, sky=sky).first_order[0]))
+                t1 = noise_bias(nm._poisson_model, {"e1": 0.3}, amp=amp, sky=sky)
+                pred_raw, pred_first = float(t1.first_order[0]), None
+                first = e1 - np.asarray(b_at(jnp.asarray(np.where(np.abs(e1) < 1, e1, 0.3))))
+                ok = np.isfinite(first) & (np.abs(e1) < 1)
+                rows = {"raw": (e1 - 0.3 - cv)[ok], "first": (first - 0.3 - cv)[ok]}
+            else:
+                if kind == "correlated":
+                    tril = jnp.linalg.cholesky(jnp.asarray(nm._covariance(sigma)))
+                    linv = jax.scipy.linalg.solve_triangular(tril, jnp.eye(100), lower=True)
+                    noise = jax.random.normal(k, (n_pairs, 100)) @ tril.T
+                    white = lambda b, linv=linv: linv @ nm._render_e1(b)  # noqa: E731
+                    to_white = lambda d, linv=linv: linv @ d  # noqa: E731
+                    model, kw = nm._correlated_model, dict(tril=tril)
+                else:
+                    smap = jnp.asarray(nm._sigma_map(sigma)).ravel()
+                    noise = jax.random.normal(k, (n_pairs, 100)) * smap
+                    white = lambda b, smap=smap: nm._render_e1(b) / smap  # noqa: E731
+                    to_white = lambda d, smap=smap: d / smap  # noqa: E731
+                    model, kw = nm._gaussian_e1, dict(noise_sigma=smap)
+                data = jnp.concatenate([mu0 + noise, mu0 - noise])
+
+                def derivs(b, d, white=white, to_white=to_white):
+                    m, m1, m2 = nm._derivs(white, b)
+                    r = to_white(d) - m
+                    return jnp.sum(r * m1), jnp.sum(r * m2 - m1**2)
+
+                e1 = np.asarray(nm._newton(derivs, data))
+                _, m1, _ = nm._derivs(white, jnp.asarray(0.3))
+                z1 = np.asarray(jax.vmap(to_white)(noise) @ m1)
+                cv = z1**2 / float(jnp.sum(m1**2)) - 1.0
+                b_at = jax.jit(jax.vmap(lambda b: noise_bias(model, {"e1": b}, **kw).first_order[0]))
+                t2 = second_order_bias(model, {"e1": 0.3}, **kw)
+                pred_raw, pred_first = float(t2.first_order + t2.intrinsic), float(t2.residual_first_corrected)
+                first = e1 - np.asarray(b_at(jnp.asarray(np.where(np.abs(e1) < 1, e1, 0.3))))
+                good = np.isfinite(first) & (np.abs(e1) < 1)  # plain Newton from the truth can diverge at low S/N
+                ok = good[:n_pairs] & good[n_pairs:]
+                pair = lambda x: ((x[:n_pairs] + x[n_pairs:]) / 2 - 0.3)[ok]  # noqa: E731
+                rows = {}
+                for name, x in (("raw", pair(e1)), ("first", pair(first))):
+                    beta = np.cov(x, cv[ok])[0, 1] / np.var(cv[ok], ddof=1)
+                    rows[name] = x - beta * cv[ok]
+            stats = {name: (x.mean(), x.std(ddof=1) / np.sqrt(x.size)) for name, x in rows.items()}
+            first_pred = "—" if pred_first is None else f"{pred_first:+.2e}"
+            lines.append(f"| {kind} | {snr:g} | {int(np.sum(ok)) * (1 if kind == 'Poisson' else 2)}/{2 * n_pairs} | {pred_raw:+.2e} | {stats['raw'][0]:+.2e} ± {stats['raw'][1]:.1e} | "
+                         f"{first_pred} | {stats['first'][0]:+.2e} ± {stats['first'][1]:.1e} |")
+            print(lines[-1], flush=True)
+    return "\n".join(lines)
+
+
 def main(argv=None):
     global BATCH
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
@@ -126,6 +208,9 @@ def main(argv=None):
     flux = float(ns.render.flux_from_peak(E0, 1.2))
     records = []
     cases = args.cases.split(",")
+    if "noise" in cases:
+        print("1-D e1 MLE, other noise models:\n" + noise_model_rows(snrs, args.n_pairs, key))
+        cases.remove("noise")
     if "iso" in cases:
         print(f"first-order MLE bias of the radial component, S/N {snrs[0]:g}:\n" + isotropy_table(snrs[0]))
         cases.remove("iso")

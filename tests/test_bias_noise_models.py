@@ -163,3 +163,41 @@ def test_mc_poisson_first_order_within_two_sigma(key):
     assert abs(mean - float(t.first_order[0])) < 2 * se
     assert abs(mean) > 10 * se
     assert abs(mean - float(naive)) > 5 * se  # the galaxy's own photon noise matters: sky-only is rejected
+
+
+def _sigma_map(sigma):
+    """A per-pixel noise map with the mean variance sigma^2: noisier towards the right edge (x 0.5 to 1.5)."""
+    ramp = np.linspace(0.5, 1.5, SHAPE[1])[None, :] * np.ones(SHAPE)
+    return sigma * np.sqrt(ramp / ramp.mean())
+
+
+def test_mc_variance_map_first_and_second_order_within_two_sigma(key):
+    """Per-pixel variance map at S/N 40: MC mean bias of the 1-D e1 MLE vs b1 + b2 from the map,
+    within 2 sigma. (For this ramp a uniform noise of the same mean variance predicts nearly
+    the same bias, -6.43e-4 against -6.32e-4: printed, not asserted.)"""
+    n_pairs = 3000
+    smap = jnp.asarray(_sigma_map(float(sims.noise_sigma_for_snr(40.0))))
+    w = (1.0 / smap**2).ravel()
+    mu0 = _render_e1(jnp.asarray(0.3))
+    noise = jax.random.normal(jax.random.fold_in(key, 13), (n_pairs, 100)) * smap.ravel()
+    data = jnp.concatenate([mu0 + noise, mu0 - noise])
+
+    def derivs(b, d):
+        m, m1, m2 = _derivs(_render_e1, b)
+        r = d - m
+        return jnp.sum(w * r * m1), jnp.sum(w * (r * m2 - m1**2))
+
+    e1 = np.asarray(_newton(derivs, data))
+    _, m1, _ = _derivs(_render_e1, jnp.asarray(0.3))
+    f = float(jnp.sum(w * m1**2))
+    cv = np.asarray(noise @ (w * m1)) ** 2 / f - 1.0  # Z1^2 / F - 1: mean zero exactly
+    pair = (e1[:n_pairs] + e1[n_pairs:]) / 2 - 0.3
+    beta = np.cov(pair, cv)[0, 1] / np.var(cv, ddof=1)
+    x = pair - beta * cv
+    mean, se = x.mean(), x.std(ddof=1) / np.sqrt(x.size)
+    t = second_order_bias(_gaussian_e1, {"e1": 0.3}, noise_sigma=smap.ravel())
+    uniform = second_order_bias(_gaussian_e1, {"e1": 0.3}, noise_sigma=float(jnp.sqrt(jnp.mean(smap**2))))
+    pred, pred_u = float(t.first_order + t.intrinsic), float(uniform.first_order + uniform.intrinsic)
+    print(f"variance map, S/N 40: MC {mean:.3e} ± {se:.1e}, predicted {pred:.3e}; uniform noise {pred_u:.3e}")
+    assert abs(mean - pred) < 2 * se
+    assert abs(mean) > 10 * se
