@@ -119,6 +119,10 @@ def noise_model_rows(snrs, n_pairs, key):
 
     from numpyro_shapes.bias import noise_bias, second_order_bias
 
+    def chunked(fn, x, size=500):  # bounded memory: the Poisson Cox-Snell route is (k, P)-sized per stamp
+        x = jnp.asarray(x)
+        return np.concatenate([np.asarray(fn(x[i : i + size])) for i in range(0, x.shape[0], size)])
+
     lines = ["| noise | S/N | stamps | b1 + b2 (pred.) | raw (MC) | b2 - b1[b1] (pred.) | 1st-order corrected (MC) |",
              "| --- | --- | --- | --- | --- | --- | --- |"]
     mu0 = nm._render_e1(jnp.asarray(0.3))
@@ -144,7 +148,7 @@ def noise_model_rows(snrs, n_pairs, key):
                 b_at = jax.jit(jax.vmap(lambda b: noise_bias(nm._poisson_model, {"e1": b}, amp=amp, sky=sky).first_order[0]))
                 t1 = noise_bias(nm._poisson_model, {"e1": 0.3}, amp=amp, sky=sky)
                 pred_raw, pred_first = float(t1.first_order[0]), None
-                first = e1 - np.asarray(b_at(jnp.asarray(np.where(np.abs(e1) < 1, e1, 0.3))))
+                first = e1 - chunked(b_at, np.where(np.abs(e1) < 1, e1, 0.3))
                 ok = np.isfinite(first) & (np.abs(e1) < 1)
                 rows = {"raw": (e1 - 0.3 - cv)[ok], "first": (first - 0.3 - cv)[ok]}
             else:
@@ -175,7 +179,7 @@ def noise_model_rows(snrs, n_pairs, key):
                 b_at = jax.jit(jax.vmap(lambda b: noise_bias(model, {"e1": b}, **kw).first_order[0]))
                 t2 = second_order_bias(model, {"e1": 0.3}, **kw)
                 pred_raw, pred_first = float(t2.first_order + t2.intrinsic), float(t2.residual_first_corrected)
-                first = e1 - np.asarray(b_at(jnp.asarray(np.where(np.abs(e1) < 1, e1, 0.3))))
+                first = e1 - chunked(b_at, np.where(np.abs(e1) < 1, e1, 0.3))
                 good = np.isfinite(first) & (np.abs(e1) < 1)  # plain Newton from the truth can diverge at low S/N
                 ok = good[:n_pairs] & good[n_pairs:]
                 pair = lambda x: ((x[:n_pairs] + x[n_pairs:]) / 2 - 0.3)[ok]  # noqa: E731

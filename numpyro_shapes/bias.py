@@ -350,9 +350,12 @@ def cox_snell(loglik: Callable, flat0: jax.Array, mu0: jax.Array, variance: jax.
     """
     fisher = -jax.hessian(loglik)(flat0, mu0)
     k3 = jax.jacfwd(jax.jacfwd(jax.jacfwd(loglik)))(flat0, mu0)  # E d3L = d3L at d = mu
-    dk = jax.jacfwd(jax.grad(loglik, argnums=0), argnums=1)(flat0, mu0)  # (k, P)
-    djm = jax.jacfwd(jax.hessian(loglik, argnums=0), argnums=1)(flat0, mu0)  # (k, k, P)
-    jkjm = jnp.einsum("p,kp,jmp->kjm", variance, dk, djm)  # J_{k,jm}
+    # d_{d_p} of L at d = mu (reverse mode over the data), then its theta-derivatives by forward
+    # mode: k tangents instead of P
+    dl_dd = lambda tf: jax.grad(loglik, argnums=1)(tf, mu0)  # noqa: E731  (P,)
+    dk = jax.jacfwd(dl_dd)(flat0)  # (P, k): d_{d_p} d_k L
+    djm = jax.jacfwd(jax.jacfwd(dl_dd))(flat0)  # (P, k, k): d_{d_p} d^2_{jm} L
+    jkjm = jnp.einsum("p,pk,pjm->kjm", variance, dk, djm)  # J_{k,jm}
     finv = jnp.linalg.inv(fisher)
     b = 0.5 * jnp.einsum("ij,km,jkm->i", finv, finv, k3 + 2.0 * jnp.transpose(jkjm, (1, 0, 2)))
     return b, fisher
