@@ -244,7 +244,7 @@ class _View(NamedTuple):
     weight: jax.Array  # (P,) mask / sigma^2 (ones after whitening; 1/mu0 for Poisson)
     log_prior: Callable  # flat -> sum of the latent sites' log densities
     noise: str = "gaussian"  # "gaussian" (independent or whitened) or "poisson"
-    loglik: Callable | None = None  # (flat, d) -> log likelihood, for the Cox-Snell route
+    loglik: Callable | None = None  # (flat, d) -> log likelihood (of the whitened data), for Cox-Snell
     variance: jax.Array | None = None  # (P,) Var d_p at the parameter
 
 
@@ -285,7 +285,11 @@ def _view(model, latent, unravel, flat0, obs_site, kwargs) -> _View:
         def whitened(tf):
             return jax.scipy.linalg.solve_triangular(tril, site(tf).loc, lower=True).ravel()
 
-        return _View(whitened, jnp.ones(tril.shape[-1]), log_prior)
+        def white_loglik(tf, d):
+            return -0.5 * jnp.sum((d - whitened(tf)) ** 2)
+
+        ones = jnp.ones(tril.shape[-1])
+        return _View(whitened, ones, log_prior, "gaussian", white_loglik, ones)
     if kind == "poisson":
         mu0 = site(flat0).rate.ravel()
 
@@ -362,13 +366,8 @@ def cox_snell(loglik: Callable, flat0: jax.Array, mu0: jax.Array, variance: jax.
 
 
 def _first_order_core(view: _View, flat0, method: str):
-    if view.noise == "poisson" or (method == "loglik" and view.loglik is not None):
+    if view.noise == "poisson" or method == "loglik":
         b, fisher = cox_snell(view.loglik, flat0, view.mean(flat0), view.variance)
-    elif method == "loglik":  # whitened correlated noise: independent unit-variance pixels
-        def loglik(tf, d):
-            return -0.5 * jnp.sum((d - view.mean(tf)) ** 2)
-
-        b, fisher = cox_snell(loglik, flat0, view.mean(flat0), view.weight)
     else:
         jac = jax.jacfwd(view.mean)(flat0)
         hess = jax.jacfwd(jax.jacfwd(view.mean))(flat0)
