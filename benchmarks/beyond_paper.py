@@ -204,6 +204,8 @@ def main(argv=None):
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--out", default=None)
     ap.add_argument("--batch-size", type=int, default=BATCH, help="fit_map chunk length")
+    ap.add_argument("--six-order2", action="store_true",
+                    help="also correct(order=2) in the 6free case (about 0.7 s per galaxy: the mean's 4th derivatives)")
     args = ap.parse_args(argv)
     BATCH = args.batch_size
     print(f"machine: {platform.machine()} {os.cpu_count()} cores; jax {jax.__version__}; numpyro_shapes {ns.__version__}")
@@ -227,7 +229,7 @@ def main(argv=None):
                 kw = dict(size=dist.LogNormal(jnp.log(1.2), 1.0), flux=dist.Normal(flux, 10 * flux),
                           centroid=dist.Normal(jnp.zeros(2), 2.0).to_event(1), free="e")
                 truth = {"centroid": jnp.zeros(2), "e": E0, "flux": jnp.asarray(flux), "size": jnp.asarray(1.2)}
-                records.append(run_case("e, size, flux, centroid free", k, snr, args.n_pairs, sims.PAPER, kw, truth, {}, False))
+                records.append(run_case("e, size, flux, centroid free", k, snr, args.n_pairs, sims.PAPER, kw, truth, {}, args.six_order2))
             elif case == "psf":
                 for psf in (0.5, 1.0, 1.5):
                     setup = sims.Setup(psf_sigma=psf)

@@ -71,7 +71,7 @@ from jax.flatten_util import ravel_pytree
 from numpyro import handlers
 
 from .distributions import UniformDisk
-from .expansion import expected_mode_series, n_distinct_multi_indices
+from .expansion import expected_mode_series, noise_dimension
 from .errors import ShapesValueError, check_positive, require_x64
 from .fit import MapFit, _freeze, gaussian_observation, map_chunks
 from .models import FREE_CHOICES
@@ -224,8 +224,21 @@ class MultivariateSecondOrder(NamedTuple):
 # --------------------------------------------------------------------------------------
 
 
-def _trace(model, params, **model_kwargs):
-    return handlers.trace(handlers.seed(handlers.substitute(model, data=params), jax.random.PRNGKey(0))).get_trace(**model_kwargs)
+def _trace(model, params, _obs: str | None = None, **model_kwargs):
+    """Trace of ``model`` at ``params``. The unobserved site ``_obs`` (the data: ``image`` is not
+    passed) gets a zero placeholder instead of a random draw: nothing here uses its value, and
+    drawing it would put the sampler (e.g. ``jax.random.poisson``) under every derivative."""
+
+    def value(msg):
+        if msg["type"] != "sample":
+            return None
+        if msg["name"] in params:
+            return params[msg["name"]]
+        if msg["name"] == _obs and msg["value"] is None:
+            return jnp.zeros(msg["fn"].shape(msg["kwargs"].get("sample_shape", ())))
+        return None
+
+    return handlers.trace(handlers.seed(handlers.substitute(model, substitute_fn=value), jax.random.PRNGKey(0))).get_trace(**model_kwargs)
 
 
 #: Mean, sigma and mask weights of the Gaussian observation site (from a trace); shared with
@@ -246,6 +259,15 @@ class _View(NamedTuple):
     noise: str = "gaussian"  # "gaussian" (independent or whitened) or "poisson"
     loglik: Callable | None = None  # (flat, d) -> log likelihood (of the whitened data), for Cox-Snell
     variance: jax.Array | None = None  # (P,) Var d_p at the parameter
+    flat_prior: bool = False  # every latent density is constant on its support (an MLE)
+
+
+#: Latent distributions whose log density is constant on the support: their derivatives vanish.
+_FLAT_PRIORS = (UniformDisk, dist.Uniform, dist.ImproperUniform)
+
+
+def _has_flat_prior(tr, latent) -> bool:
+    return all(isinstance(_unwrap_plain(tr[k]["fn"]), _FLAT_PRIORS) for k in latent)
 
 
 def _unwrap_plain(fn):
@@ -257,7 +279,7 @@ def _unwrap_plain(fn):
 
 def _noise_kind(model, params, obs_site, kwargs) -> str:
     """``"gaussian"`` (Normal, masked or not), ``"correlated"`` (MultivariateNormal) or ``"poisson"``."""
-    tr = _trace(model, params, **kwargs)
+    tr = _trace(model, params, obs_site, **kwargs)
     if obs_site not in tr:
         raise ShapesValueError(f"model has no site {obs_site!r}; sites: {sorted(tr)}")
     fn = _unwrap_plain(tr[obs_site]["fn"])
@@ -268,13 +290,13 @@ def _noise_kind(model, params, obs_site, kwargs) -> str:
     return "gaussian"  # observation_site raises a typed error for anything else
 
 
-def _view(model, latent, unravel, flat0, obs_site, kwargs) -> _View:
+def _view(model, latent, unravel, flat0, obs_site, kwargs, flat_prior: bool = False) -> _View:
     def log_prior(tf):
-        t = _trace(model, unravel(tf), **kwargs)
+        t = _trace(model, unravel(tf), obs_site, **kwargs)
         return sum(jnp.sum(t[k]["fn"].log_prob(t[k]["value"])) for k in latent)
 
     def site(tf):
-        return _unwrap_plain(_trace(model, unravel(tf), **kwargs)[obs_site]["fn"])
+        return _unwrap_plain(_trace(model, unravel(tf), obs_site, **kwargs)[obs_site]["fn"])
 
     kind = _noise_kind(model, unravel(flat0), obs_site, kwargs)
     if kind == "correlated":
@@ -289,7 +311,7 @@ def _view(model, latent, unravel, flat0, obs_site, kwargs) -> _View:
             return -0.5 * jnp.sum((d - whitened(tf)) ** 2)
 
         ones = jnp.ones(tril.shape[-1])
-        return _View(whitened, ones, log_prior, "gaussian", white_loglik, ones)
+        return _View(whitened, ones, log_prior, "gaussian", white_loglik, ones, flat_prior)
     if kind == "poisson":
         mu0 = site(flat0).rate.ravel()
 
@@ -299,7 +321,7 @@ def _view(model, latent, unravel, flat0, obs_site, kwargs) -> _View:
         def loglik(tf, d):  # Poisson, up to the d-only term: affine in d
             return jnp.sum(d * jnp.log(rate(tf)) - rate(tf))
 
-        return _View(rate, 1.0 / mu0, log_prior, "poisson", loglik, mu0)
+        return _View(rate, 1.0 / mu0, log_prior, "poisson", loglik, mu0, flat_prior)
 
     _, scale, w, _ = observation_site(model, unravel(flat0), obs_site, **kwargs)
 
@@ -312,7 +334,7 @@ def _view(model, latent, unravel, flat0, obs_site, kwargs) -> _View:
         return -0.5 * jnp.sum(weight * (d - mean(tf)) ** 2)
 
     variance = jnp.where(weight > 0, 1.0 / jnp.where(weight > 0, weight, 1.0), 0.0)
-    return _View(mean, weight, log_prior, "gaussian", gaussian_loglik, variance)
+    return _View(mean, weight, log_prior, "gaussian", gaussian_loglik, variance, flat_prior)
 
 
 def _taylor(f: Callable, t0: jax.Array, order: int) -> jax.Array:
@@ -410,7 +432,7 @@ def _second_mv_core(view: _View, flat0, method: str):
     _require_gaussian(view)
     derivs = _mean_derivatives(view.mean, flat0)
     lp = _mean_derivatives(view.log_prior, flat0, 3)
-    return second_order_expansion(derivs, view.weight, lp)
+    return second_order_expansion(derivs, view.weight, lp, has_prior=not view.flat_prior)
 
 
 _CORES = {"first": _first_order_core, "second": _second_order_core, "second_mv": _second_mv_core}
@@ -446,12 +468,13 @@ def _evaluate(kind: str, model, params: dict, obs_site: str, method: str, model_
         if _noise_kind(model, p, obs_site, model_kwargs) == "gaussian":
             _, _, _, tr = observation_site(model, p, obs_site, **model_kwargs)  # typed error if not Normal
         else:
-            tr = _trace(model, p, **model_kwargs)
+            tr = _trace(model, p, obs_site, **model_kwargs)
         box["latent"] = tuple(_latent_names(tr, obs_site))
+        box["flat_prior"] = _has_flat_prior(tr, box["latent"])
         return 0.0
 
     jax.eval_shape(probe, params)
-    latent = box["latent"]
+    latent, flat_prior = box["latent"], box["flat_prior"]
     missing = set(latent) - set(params)
     if missing:
         raise ShapesValueError(f"params must give every latent site; missing {sorted(missing)}")
@@ -469,13 +492,13 @@ def _evaluate(kind: str, model, params: dict, obs_site: str, method: str, model_
 
     sigma = model_kwargs.pop("noise_sigma", None)
     dyn, layout = _split_kwargs(model_kwargs)
-    key = (kind, method, model, obs_site, latent, tuple(jnp.shape(sub[k]) for k in latent), sigma is None, layout)
+    key = (kind, method, model, obs_site, latent, tuple(jnp.shape(sub[k]) for k in latent), sigma is None, layout, flat_prior)
 
     def run(flat, dyn_, sigma_):
         kw = _join_kwargs(dyn_, layout)
         if sigma_ is not None:
             kw["noise_sigma"] = sigma_
-        return _CORES[kind](_view(model, latent, unravel, flat, obs_site, kw), flat, method)
+        return _CORES[kind](_view(model, latent, unravel, flat, obs_site, kw, flat_prior), flat, method)
 
     try:
         hash(key)
@@ -553,7 +576,9 @@ def second_order_gaussian(sums: PixelSums, log_prior_derivs: jax.Array = (0.0, 0
     return SecondOrderTerms(b1, l1 / f, b2, b2p, bb, bbp, f, s, jnp.stack([l1, l2, l3]))
 
 
-def second_order_expansion(derivs: tuple, weight: jax.Array, log_prior_derivs: tuple) -> MultivariateSecondOrder:
+def second_order_expansion(
+    derivs: tuple, weight: jax.Array, log_prior_derivs: tuple, *, has_prior: bool = True
+) -> MultivariateSecondOrder:
     r"""All bias terms through $O(\nu^{-4})$ for $k$ parameters and Gaussian noise, from mean derivatives.
 
     The intrinsic terms are the exact Gaussian expectations of the fourth-order term of the
@@ -575,13 +600,15 @@ def second_order_expansion(derivs: tuple, weight: jax.Array, log_prior_derivs: t
         weight: ``(P,)`` $1/\sigma_p^2$ (0 for masked pixels).
         log_prior_derivs: ``(l1, l2, l3)``: gradient ``(k,)``, Hessian ``(k, k)`` and third
             derivative ``(k, k, k)`` of $L_p$ (zeros: the MLE).
+        has_prior: ``False`` declares $L_p$ flat (an MLE): the noise series is then evaluated
+            once instead of twice, and ``log_prior_derivs`` must be zeros.
 
     Returns:
         :class:`MultivariateSecondOrder`.
     """
     d1, d2, d3, d4 = derivs
     l1, l2, l3 = log_prior_derivs
-    series = expected_mode_series(derivs, weight, log_prior_derivs)
+    series = expected_mode_series(derivs, weight, log_prior_derivs, has_prior=has_prior)
 
     def first_order_at(delta):  # b^(1), b^(1) + b^(1)_p at theta + delta (Taylor polynomials)
         jac = d1 + jnp.einsum("pab,b->pa", d2, delta) + 0.5 * jnp.einsum("pabc,b,c->pa", d3, delta, delta) + jnp.einsum("pabcd,b,c,d->pa", d4, delta, delta, delta) / 6
@@ -594,7 +621,7 @@ def second_order_expansion(derivs: tuple, weight: jax.Array, log_prior_derivs: t
     b0 = first_order_at(zero)
     jac_b = jax.jacfwd(first_order_at)(zero)  # (2, k, k)
     hess_b = jax.jacfwd(jax.jacfwd(first_order_at))(zero)  # (2, k, k, k)
-    finv = jnp.linalg.inv(series.fisher)
+    finv = jnp.linalg.inv(series.fisher)  # k x k, once more: cheap beside the expectation
     bob = jnp.einsum("sia,sa->si", jac_b, b0) + 0.5 * jnp.einsum("siab,ab->si", hess_b, finv)
     return MultivariateSecondOrder(
         series.first_noise,
@@ -681,8 +708,10 @@ def multivariate_second_order(model: Callable, params: dict, *, obs_site: str = 
     to 4th order by nested forward mode (float64), the log prior to 3rd.
 
     Cost: the expectation takes $D^2 + D + 1$ evaluations of the series, with
-    $D = \min(P, \#\text{multi-indices})$: $D = 14$ for two parameters, $D = P$ (100 on the
-    paper's stamps) for six.
+    $D = \min(P, k + k(k+1)/2)$ (the span of the first and second derivatives:
+    :mod:`numpyro_shapes.expansion`): $D = 5$ for two parameters, 27 for six. For six the
+    fourth derivatives of the mean cost more than the expectation. A flat prior (an MLE) is
+    detected and its series evaluated once.
 
     Args:
         model: a NumPyro model with a Gaussian observation site ``obs_site``.
@@ -815,10 +844,10 @@ _EXPANSION_BUDGET = 25_000_000
 
 def _expansion_batch(k: int, batch_size: int) -> int:
     r"""Chunk length for order-2 terms of ``k`` parameters: the expectation evaluates the series
-    at up to $D^2 + D + 1$ points with $k^4$-element intermediates ($D \le$ distinct multi-indices)."""
+    at up to $D^2 + D + 1$ points with $k^4$-element intermediates ($D \le k + k(k+1)/2$)."""
     if k == 1:
         return batch_size
-    d = n_distinct_multi_indices(k)
+    d = noise_dimension(2**62, k)
     return int(max(1, min(batch_size, _EXPANSION_BUDGET // ((d * d + d + 1) * k**4))))
 
 

@@ -36,13 +36,24 @@ $$
  + \underbrace{\mathbb E\,\delta_4}_{b^{(2)} + b^{(2)}_p,\ \propto\nu^{-4}} + O(\nu^{-6}).
 $$
 
-**The expectation.** The noise enters only through the $Z$'s, i.e. through the projection of
-the whitened noise $\xi = \sqrt{w}\,r \sim N(0, I_P)$ on the span of the columns
-$\sqrt{w_p}\,\mu_{p,A}$, $|A| \le 4$, whose dimension is at most
-$D = \min(P, \#\{\text{distinct } A\})$. So $\delta_4 = q(u)$ with $u \sim N(0, I_D)$ and $q$
-an even polynomial of degree 4, whose expectation the rule ``even_quartic_expectation``
-gives exactly from $D^2 + D + 1$ values of $q$ (Isserlis' theorem, evaluated rather than
-enumerated).
+**The expectation.** The noise enters only through the $Z$'s, i.e. through the whitened noise
+$\xi = \sqrt{w}\,r \sim N(0, I_P)$ projected on the columns $\sqrt{w_p}\,\mu_{p,A}$. Every
+term of $\delta_2$ and $\delta_4$ holds $Z^{(1)}, Z^{(2)}$ to any power but **at most one factor
+of $Z^{(3)}$ or $Z^{(4)}$** ($Z^{(3)}$ first enters $\delta_3$, linearly, and $Z^{(4)}$ only
+$\delta_4$, as $\tfrac16 Z^{(4)}\circ\delta_1^3$; no product of two of them reaches $t^4$). Let
+$v = Q^\top\xi \sim N(0, I_D)$ with $Q$ an orthonormal basis of the span $V$ of the $|A| \le 2$
+columns, $D = \min(P, k + k(k+1)/2)$. Then $Z^{(m)} = M_m^\top QQ^\top\xi + M_m^\top(I - QQ^\top)\xi$,
+the second part independent of $v$ and of zero mean, so for a term $Z^{(m)} f(v)$
+
+$$
+\mathbb E\,[Z^{(m)} f(v)] = \mathbb E\,[(M_m^\top Q\,v)\, f(v)] :
+$$
+
+replacing $Z^{(3)}, Z^{(4)}$ by their conditional means $M_m^\top Q v$ leaves $\mathbb E\,\delta_2$
+and $\mathbb E\,\delta_4$ exact. So $\delta_4 = q(v)$, $q$ an even polynomial of degree 4 in
+$D$ variables ($D = 5$ for $k = 2$, $27$ for $k = 6$, against 14 and $\min(P, 209)$ for the
+full span), whose expectation the rule ``even_quartic_expectation`` gives exactly from
+$D^2 + D + 1$ values of $q$ (Isserlis' theorem, evaluated rather than enumerated).
 """
 
 from __future__ import annotations
@@ -62,6 +73,7 @@ __all__ = [
     "even_quartic_expectation",
     "expected_mode_series",
     "n_distinct_multi_indices",
+    "noise_dimension",
 ]
 
 _LETTERS = "abcdefgh"
@@ -86,6 +98,15 @@ class SeriesInputs(NamedTuple):
 def n_distinct_multi_indices(k: int, max_order: int = 4) -> int:
     """Number of distinct symmetric multi-indices of orders 1..``max_order`` in ``k`` variables."""
     return sum(math.comb(k + m - 1, m) for m in range(1, max_order + 1))
+
+
+#: Orders $|A|$ whose columns span the noise space the expectation needs (module docstring).
+SPAN_ORDER = 2
+
+
+def noise_dimension(n_pixels: int, k: int, span_order: int = SPAN_ORDER) -> int:
+    r"""$D = \min(P, \#\{A : 1 \le |A| \le \text{span\_order}\})$: the reduced noise dimension."""
+    return min(n_pixels, n_distinct_multi_indices(k, span_order))
 
 
 def phi_coefficients(derivs: tuple, weight: jax.Array) -> tuple:
@@ -120,20 +141,22 @@ def phi_coefficients(derivs: tuple, weight: jax.Array) -> tuple:
     return c1, c2, c3, c4
 
 
-def noise_basis(derivs: tuple, weight: jax.Array) -> tuple:
-    r"""Maps $B_m$ with $Z^{(m)}_{A} = \sum_p w_p r_p\,\mu_{p,A} = (B_m u)_A$, $u \sim N(0, I_D)$.
+def noise_basis(derivs: tuple, weight: jax.Array, span_order: int = SPAN_ORDER) -> tuple:
+    r"""Maps $B_m$ with $\mathbb E[Z^{(m)}_A \mid u] = (B_m u)_A$, $u \sim N(0, I_D)$.
 
-    $M_{pA} = \sqrt{w_p}\,\mu_{p,A}$ (all $|A| \le 4$, as columns) has rank at most
-    $D = \min(P, \text{distinct } A)$; with $M = U s V^\top$ and $Q = U_{:, :D}$ an orthonormal
-    basis of its range, $Z_A = M_{\cdot A}^\top\xi = M_{\cdot A}^\top Q\,(Q^\top\xi)$ and
-    $u = Q^\top\xi \sim N(0, I_D)$ for whitened noise $\xi \sim N(0, I_P)$.
+    $M_{pA} = \sqrt{w_p}\,\mu_{p,A}$. $Q$ (``(P, D)``, orthonormal, from an SVD) spans the
+    columns with $|A| \le$ ``span_order``, $D$ = :func:`noise_dimension`, and
+    $u = Q^\top\xi \sim N(0, I_D)$ for whitened noise $\xi \sim N(0, I_P)$. Then
+    $B_m = M_m^\top Q$: exactly $Z^{(m)}$ for $m \le$ ``span_order``, its conditional mean given
+    $u$ above it, which is all the expectations of :func:`expected_mode_series` need when
+    ``span_order >= 2`` (module docstring). ``span_order = 4`` spans every column, so
+    $B_m u = Z^{(m)}$ for all $m$ (the unreduced rule; for tests).
     """
     p, k = derivs[0].shape
     sw = jnp.sqrt(weight)
-    cols = jnp.concatenate([(sw.reshape((p,) + (1,) * (m + 1)) * d).reshape(p, -1) for m, d in enumerate(derivs)], axis=1)
-    dim = min(p, n_distinct_multi_indices(k, len(derivs)))
-    u_mat, _, _ = jnp.linalg.svd(cols, full_matrices=False)
-    q = u_mat[:, :dim]  # (P, D)
+    cols = [(sw.reshape((p,) + (1,) * (m + 1)) * d).reshape(p, -1) for m, d in enumerate(derivs)]
+    u_mat, _, _ = jnp.linalg.svd(jnp.concatenate(cols[:span_order], axis=1), full_matrices=False)
+    q = u_mat[:, : noise_dimension(p, k, span_order)]  # (P, D)
     return tuple(jnp.einsum("p...,pd->...d", sw.reshape((p,) + (1,) * (m + 1)) * d, q) for m, d in enumerate(derivs))
 
 
@@ -245,30 +268,39 @@ class ExpectedSeries(NamedTuple):
     fisher: jax.Array
 
 
-def series_inputs(derivs: tuple, weight: jax.Array, log_prior_derivs: tuple) -> SeriesInputs:
+def series_inputs(derivs: tuple, weight: jax.Array, log_prior_derivs: tuple, span_order: int = SPAN_ORDER) -> SeriesInputs:
     """:class:`SeriesInputs` from ``derivs = (D1, .., D4)``, ``weight = 1/σ²`` and ``(l1, l2, l3)``."""
     phi = phi_coefficients(derivs, weight)
-    return SeriesInputs(phi, noise_basis(derivs, weight), tuple(log_prior_derivs), jnp.linalg.inv(phi[0]))
+    return SeriesInputs(phi, noise_basis(derivs, weight, span_order), tuple(log_prior_derivs), jnp.linalg.inv(phi[0]))
 
 
-def expected_mode_series(derivs: tuple, weight: jax.Array, log_prior_derivs: tuple) -> ExpectedSeries:
+def expected_mode_series(
+    derivs: tuple, weight: jax.Array, log_prior_derivs: tuple, *, has_prior: bool = True, span_order: int = SPAN_ORDER
+) -> ExpectedSeries:
     r"""$\mathbb E\,\delta_2$ and $\mathbb E\,\delta_4$, with and without the prior.
 
     Args:
         derivs: ``(D1, D2, D3, D4)``, $D_m$ of shape ``(P,) + (k,)*m``: the mean's derivatives.
         weight: ``(P,)`` $1/\sigma_p^2$ (0: masked pixel).
         log_prior_derivs: ``(l1, l2, l3)`` of shapes ``(k,)``, ``(k, k)``, ``(k, k, k)``.
+        has_prior: ``False`` when the log prior is flat (an MLE): the series is then evaluated
+            once, the "with prior" fields equal the others, and ``log_prior_derivs`` is ignored.
+        span_order: see :func:`noise_basis` (2: the reduced, exact rule; 4: the full span).
 
     Returns:
         :class:`ExpectedSeries`.
     """
-    inputs = series_inputs(derivs, weight, log_prior_derivs)
+    inputs = series_inputs(derivs, weight, log_prior_derivs, span_order)
     dim = inputs.z_maps[0].shape[-1]
 
     def q(u):
         mle = mode_series(inputs, u, 0.0)
+        if not has_prior:
+            return jnp.stack([mle[1], mle[3]])
         mapx = mode_series(inputs, u, 1.0)
         return jnp.stack([mle[1], mapx[1], mle[3], mapx[3]])
 
     e = even_quartic_expectation(q, dim, dtype=weight.dtype)
+    if not has_prior:
+        return ExpectedSeries(e[0], e[0], e[1], e[1], inputs.phi[0])
     return ExpectedSeries(e[0], e[1], e[2], e[3], inputs.phi[0])

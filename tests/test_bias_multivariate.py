@@ -218,6 +218,41 @@ def test_two_parameters_match_the_implicit_function_oracle(theta0):
     np.testing.assert_allclose(mle.intrinsic_prior, 0.0, atol=1e-14)
 
 
+@pytest.mark.parametrize("free", ["e", pytest.param("all", marks=pytest.mark.slow)])
+def test_reduced_noise_span_equals_the_full_span(free):
+    """The expectation over the span of the |A| <= 2 columns (Z3, Z4 by their conditional means;
+    D = 5 for k = 2, 27 for k = 6) equals the rule over every column (D = 14; D = P = 100 for
+    k = 6): each term of delta_4 holds at most one Z3 or Z4 factor. Galaxy mean (P = 100 > D),
+    Student-t-like prior with non-zero third derivatives, so the prior cross-terms are in."""
+    from numpyro_shapes.expansion import expected_mode_series, noise_dimension
+
+    sig = float(sims.noise_sigma_for_snr(20.0))
+    if free == "e":
+        truth, kw = {"e": E0}, dict(flux=FLUX, free="e")
+    else:
+        truth = {"centroid": jnp.array([0.1, -0.05]), "e": E0, "flux": jnp.asarray(FLUX), "size": jnp.asarray(1.2)}
+        kw = dict(size=dist.LogNormal(jnp.log(1.2), 1.0), flux=dist.Normal(FLUX, 10 * FLUX),
+                  centroid=dist.Normal(jnp.zeros(2), 2.0).to_event(1), free="e")
+    flat0, unravel = ravel_pytree(truth)
+    mean = lambda f: observation_site(galaxy_model, unravel(f), noise_sigma=sig, **kw)[0].ravel()  # noqa: E731
+    lp = lambda t: -2.0 * jnp.sum(jnp.log1p((t - 0.1) ** 2 / 3))  # noqa: E731
+    derivs = jax.jit(lambda f: tuple(_nth(mean, m)(f) for m in range(1, 5)))(flat0)
+    ell = tuple(_nth(lp, m)(flat0) for m in range(1, 4))
+    weight = jnp.full(derivs[0].shape[0], 1.0 / sig**2)
+    k = flat0.shape[0]
+    assert noise_dimension(weight.shape[0], k) < noise_dimension(weight.shape[0], k, 4)  # really reduced
+    reduced = jax.jit(lambda d, l: expected_mode_series(d, weight, l))(derivs, ell)
+    full = jax.jit(lambda d, l: expected_mode_series(d, weight, l, span_order=4))(derivs, ell)
+    for a, b in zip(reduced, full):
+        np.testing.assert_allclose(a, b, rtol=1e-9, atol=1e-14 * float(jnp.max(jnp.abs(b))))
+    # and the single-series (flat prior) path is the prior-free part
+    mle = jax.jit(lambda d, l: expected_mode_series(d, weight, l, has_prior=False))(derivs, ell)
+    scale = float(jnp.max(jnp.abs(full.second_noise)))
+    np.testing.assert_allclose(mle.second_noise, full.second_noise, rtol=1e-9, atol=1e-12 * scale)
+    np.testing.assert_allclose(mle.first_total, full.first_noise, rtol=1e-9, atol=1e-12 * scale)
+    assert np.all(np.abs(np.asarray(full.second_total - full.second_noise)) > 0)  # the prior is in
+
+
 def test_terms_scale_as_powers_of_the_noise():
     p = {"t": jnp.array([0.2, -0.1])}
     a = multivariate_second_order(_toy_model, p, noise_sigma=1.0 / jnp.sqrt(W), prior=False)

@@ -102,14 +102,18 @@ def test_global_mode_matches_brute_force_grid(nu10_stamps, prior):
     pts = np.stack(np.meshgrid(g, g, indexing="ij"), -1).reshape(-1, 2)
     pts = pts[np.sum(pts**2, -1) < 0.98**2]
     vals = np.nan_to_num(np.asarray(grid_f(images, jnp.asarray(pts))), nan=-np.inf)
-    # Zoom in around each of the 4 best coarse points (modes can be close in density), keep
-    # the best end point.
-    top = 4
-    best = pts[np.argsort(-vals, axis=1)[:, :top]].reshape(n * top, 2)
+    # Zoom in from two coarse starts per stamp (modes can be close in density): the best coarse
+    # point and the best one at least 0.2 away from it (another basin, if there is one); keep
+    # the better end point. Shrinking by 5 over 9 levels ends at a spacing of 2.6e-8.
+    top = 2
+    first = np.argmax(vals, axis=1)
+    far = np.linalg.norm(pts[None, :, :] - pts[first][:, None, :], axis=-1) > 0.2
+    second = np.argmax(np.where(far, vals, -np.inf), axis=1)
+    best = np.stack([pts[first], pts[second]], axis=1).reshape(n * top, 2)
     imgs = jnp.repeat(images, top, axis=0)
     k = np.arange(-5, 6)
-    for _ in range(12):
-        h /= 4.0
+    for _ in range(9):
+        h /= 5.0
         off = np.stack(np.meshgrid(k * h, k * h, indexing="ij"), -1).reshape(-1, 2)
         cand = best[:, None, :] + off[None]
         v = np.asarray(grid_b(imgs, jnp.asarray(cand)))

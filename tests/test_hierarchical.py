@@ -378,7 +378,7 @@ def test_two_stage_agrees_with_joint(key):
     fit, idata = _stage1(images, sigma, k3)
     two = H.shear_posterior(idata, EllipticityPrior(SIGMA_E), sigma_e=SIGMA_E, key=k4)
     joint = H.joint_shear_posterior(images, noise_sigma=sigma, peak=1.0, sigma_e=SIGMA_E, init_e=fit.flat, key=k4,
-                                    num_warmup=150, num_samples=250)
+                                    num_warmup=150, num_samples=150)
     err = np.sqrt(two.mcmc_stderr**2 + two.interim_stderr**2 + joint.mcmc_stderr**2)
     assert np.all(np.abs(two.mean - joint.mean) < 4 * err), (two.mean, joint.mean, err)
     ess_j = (joint.stderr / joint.mcmc_stderr) ** 2

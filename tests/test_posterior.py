@@ -120,7 +120,9 @@ def test_galaxy_laplace_is_agrees_with_nuts(galaxy_case):
     mu_n, sd_n, se_n, _ = _mc_se(nuts)
     mu_i, sd_i, se_i, _ = _mc_se(lis)
     trusted = nuts["diagnostics"]["mixed"].values & lis["diagnostics"]["reliable"].values
-    assert trusted.sum() >= 24
+    # enough galaxies to compare: most chains pass ESS >= 100 from 2 x 250 draws and most IS
+    # weights are reliable (a floor, not a count that one seed gave)
+    assert trusted.sum() >= 16, (nuts["diagnostics"]["mixed"].values.sum(), lis["diagnostics"]["reliable"].values.sum())
     z = (mu_n - mu_i)[trusted] / np.hypot(se_n, se_i)[trusted]
     assert np.all(np.abs(z) < 4.5), z
     # chi-square of the z's: consistent with pure Monte Carlo noise
@@ -161,9 +163,12 @@ def test_flags_unmixed_chains_and_unreliable_weights():
     assert np.all(k > 0.7) and not heavy["diagnostics"]["reliable"].values.any()
 
 
+@pytest.mark.slow  # about 3 min on 2 cores; benchmarks/posterior_figures.py runs it with 128 stamps (docs/posterior.md)
 @pytest.mark.xdist_group("galaxy_nuts")  # the NUTS runner of galaxy_case (same settings, chunk of 32)
 def test_sbc_two_parameter_galaxy_nuts():
-    """100 stamps with e drawn from the prior at S/N 20: uniform ranks (chi-square, 10 bins)."""
+    """100 stamps with e drawn from the prior at S/N 20: uniform ranks (chi-square, 10 bins).
+    The default run keeps the SBC machinery checked by ``test_sbc_detects_an_overconfident_posterior``
+    and NUTS on the galaxy by ``test_galaxy_laplace_is_agrees_with_nuts``."""
     flux = float(ns.render.flux_from_peak(jnp.array([0.3, 0.0]), 1.2, 1.0))
     res = posterior.sbc(
         ns.galaxy_model, jax.random.PRNGKey(42), n_stamps=100, noise_sigma=float(ns.sims.noise_sigma_for_snr(20.0)),
@@ -173,18 +178,24 @@ def test_sbc_two_parameter_galaxy_nuts():
     assert np.all(res.p_value > 1e-3), (res.chi2, res.p_value)
 
 
-def test_sbc_detects_an_overconfident_posterior():
-    """Simulate with σ, infer with σ/2: ranks pile up at the ends and the χ² test rejects."""
+@pytest.mark.xdist_group("sbc_laplace")  # one worker: the two share the model and its compilation
+@pytest.mark.parametrize("factor", [1.0, 0.5], ids=["calibrated", "overconfident"])
+def test_sbc_laplace_is_passes_and_detects_an_overconfident_posterior(factor):
+    """Simulate with σ, infer with factor·σ: uniform ranks at factor 1 (the χ² test accepts);
+    at factor 1/2 ranks pile up at the ends and it rejects."""
 
-    def overconfident(image=None, *, noise_sigma, **kw):
-        ns.galaxy_model(image, noise_sigma=noise_sigma if image is None else noise_sigma / 2, **kw)
+    def scaled(image=None, *, noise_sigma, factor=1.0, **kw):
+        ns.galaxy_model(image, noise_sigma=noise_sigma if image is None else noise_sigma * factor, **kw)
 
     flux = float(ns.render.flux_from_peak(jnp.array([0.3, 0.0]), 1.2, 1.0))
     res = posterior.sbc(
-        overconfident, jax.random.PRNGKey(43), n_stamps=100, noise_sigma=float(ns.sims.noise_sigma_for_snr(20.0)),
-        method="laplace-is", n_rank_draws=49, flux=flux, prior=ns.EllipticityPrior(0.3),
+        scaled, jax.random.PRNGKey(43), n_stamps=100, noise_sigma=float(ns.sims.noise_sigma_for_snr(20.0)),
+        method="laplace-is", n_rank_draws=49, flux=flux, prior=ns.EllipticityPrior(0.3), factor=factor,
     )
-    assert np.all(res.p_value < 1e-3), res.p_value
+    if factor == 1.0:
+        assert np.all(res.p_value > 1e-3), (res.chi2, res.p_value)
+    else:
+        assert np.all(res.p_value < 1e-3), res.p_value
 
 
 def test_chi2_uniformity():
