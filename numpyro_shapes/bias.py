@@ -71,7 +71,7 @@ from jax.flatten_util import ravel_pytree
 from numpyro import handlers
 
 from .distributions import UniformDisk
-from .expansion import expected_mode_series, noise_dimension
+from .expansion import SPAN_ORDER, expected_mode_series, n_distinct_multi_indices
 from .errors import ShapesValueError, check_positive, require_x64
 from .fit import MapFit, _freeze, gaussian_observation, map_chunks
 from .models import FREE_CHOICES
@@ -621,8 +621,7 @@ def second_order_expansion(
     b0 = first_order_at(zero)
     jac_b = jax.jacfwd(first_order_at)(zero)  # (2, k, k)
     hess_b = jax.jacfwd(jax.jacfwd(first_order_at))(zero)  # (2, k, k, k)
-    finv = jnp.linalg.inv(series.fisher)  # k x k, once more: cheap beside the expectation
-    bob = jnp.einsum("sia,sa->si", jac_b, b0) + 0.5 * jnp.einsum("siab,ab->si", hess_b, finv)
+    bob = jnp.einsum("sia,sa->si", jac_b, b0) + 0.5 * jnp.einsum("siab,ab->si", hess_b, series.fisher_inv)
     return MultivariateSecondOrder(
         series.first_noise,
         series.first_total - series.first_noise,
@@ -847,7 +846,7 @@ def _expansion_batch(k: int, batch_size: int) -> int:
     at up to $D^2 + D + 1$ points with $k^4$-element intermediates ($D \le k + k(k+1)/2$)."""
     if k == 1:
         return batch_size
-    d = noise_dimension(2**62, k)
+    d = n_distinct_multi_indices(k, SPAN_ORDER)
     return int(max(1, min(batch_size, _EXPANSION_BUDGET // ((d * d + d + 1) * k**4))))
 
 

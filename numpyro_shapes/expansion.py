@@ -259,6 +259,7 @@ class ExpectedSeries(NamedTuple):
         second_noise: $\mathbb E\,\delta_4$ without the prior ($b^{(2)}$).
         second_total: $\mathbb E\,\delta_4$ with it ($b^{(2)} + b^{(2)}_p$).
         fisher: ``(k, k)``.
+        fisher_inv: ``(k, k)`` its inverse.
     """
 
     first_noise: jax.Array
@@ -266,6 +267,7 @@ class ExpectedSeries(NamedTuple):
     second_noise: jax.Array
     second_total: jax.Array
     fisher: jax.Array
+    fisher_inv: jax.Array
 
 
 def series_inputs(derivs: tuple, weight: jax.Array, log_prior_derivs: tuple, span_order: int = SPAN_ORDER) -> SeriesInputs:
@@ -302,5 +304,5 @@ def expected_mode_series(
 
     e = even_quartic_expectation(q, dim, dtype=weight.dtype)
     if not has_prior:
-        return ExpectedSeries(e[0], e[0], e[1], e[1], inputs.phi[0])
-    return ExpectedSeries(e[0], e[1], e[2], e[3], inputs.phi[0])
+        return ExpectedSeries(e[0], e[0], e[1], e[1], inputs.phi[0], inputs.fisher_inv)
+    return ExpectedSeries(e[0], e[1], e[2], e[3], inputs.phi[0], inputs.fisher_inv)
