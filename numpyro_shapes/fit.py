@@ -277,7 +277,25 @@ def _candidates(sites, image, radii, n_angles: int, pixel_scale: float = 1.0):
     return out
 
 
-def _fit_one(image, noise_sigma, *, model, kwargs, key, radii, n_angles, n_starts, maxiter, gtol, newton_steps, tol, boundary, edge_radii):
+def _flat_inverse(transforms: dict, names: tuple, stacked: dict) -> jax.Array:
+    """``(m, k)`` rows ``ravel_pytree({name: T_name^{-1}(value)})`` for ``m`` stacked values per site."""
+    m = next(iter(stacked.values())).shape[0]
+    return jnp.concatenate([jnp.reshape(transforms[k].inv(stacked[k]), (m, -1)) for k in names], axis=1)
+
+
+class _Problem(NamedTuple):
+    """The pieces of one galaxy's robust fit (traced per stage, cheap: no computation)."""
+
+    sites: dict
+    names: tuple
+    transforms: dict
+    unravel_t: Callable
+    constrain: Callable
+    f: Callable
+    logp_flat: Callable
+
+
+def _problem(image, noise_sigma, model, kwargs, key) -> _Problem:
     sites = _latent_sites(model, kwargs, image, noise_sigma, key)
     names = tuple(sorted(sites))
     transforms = {k: biject_to(sites[k]["fn"].support) for k in names}
@@ -285,10 +303,9 @@ def _fit_one(image, noise_sigma, *, model, kwargs, key, radii, n_angles, n_start
     def logp_theta(theta: dict) -> jax.Array:
         return log_density(model, (), dict(image=image, noise_sigma=noise_sigma, **kwargs), theta)[0]
 
-    cands = _candidates(sites, image, radii, n_angles, float(kwargs.get("pixel_scale", 1.0)))
-    x_cands = [{k: transforms[k].inv(c[k]) for k in names} for c in cands]
-    _, unravel_x = ravel_pytree(x_cands[0])
-    _, unravel_t = ravel_pytree({k: cands[0][k] for k in names})
+    init = {k: jnp.asarray(sites[k]["value"], dtype=jnp.result_type(float)) for k in names}
+    _, unravel_x = ravel_pytree({k: transforms[k].inv(init[k]) for k in names})
+    _, unravel_t = ravel_pytree(init)
 
     def constrain(xf):
         x = unravel_x(xf)
@@ -298,25 +315,44 @@ def _fit_one(image, noise_sigma, *, model, kwargs, key, radii, n_angles, n_start
         v = -logp_theta(constrain(xf))
         return jnp.where(jnp.isfinite(v), v, jnp.inf)
 
-    def bfgs(x0):
-        # BFGS only has to reach the basin of the mode; the Newton polish below gives the
-        # precision (and Minimize's own success flag is not exposed anyway).
-        opt = Minimize(method="BFGS", options={"maxiter": maxiter, "gtol": gtol})
-        state = opt.init(x0)
-        (_, _), state = opt.eval_and_update(lambda x: (f(x) / f_scale, None), state)
-        return opt.get_params(state)
+    def logp_flat(tf):
+        return logp_theta(unravel_t(tf))
 
-    # Coarse search: evaluate every candidate, run BFGS from the best n_starts.
-    x_all = jnp.stack([ravel_pytree(xc)[0] for xc in x_cands])
-    f_all = jax.vmap(f)(x_all)
+    return _Problem(sites, names, transforms, unravel_t, constrain, f, logp_flat)
+
+
+def _fit_starts(image, noise_sigma, *, model, kwargs, key, radii, n_angles, n_starts, **_):
+    """Stage 1 of the robust fit: evaluate every candidate, keep the best ``n_starts``.
+
+    Returns the starts ``(n_starts, k)`` in the unconstrained space, the objective scale for
+    BFGS and the candidate ranking."""
+    pb = _problem(image, noise_sigma, model, kwargs, key)
+    cands = _candidates(pb.sites, image, radii, n_angles, float(kwargs.get("pixel_scale", 1.0)))
+    # every candidate mapped to the unconstrained space in one call per site
+    x_all = _flat_inverse(pb.transforms, pb.names, {k: jnp.stack([c[k] for c in cands]) for k in pb.names})
+    f_all = jax.vmap(pb.f)(x_all)
     order = jnp.argsort(jnp.where(jnp.isfinite(f_all), f_all, jnp.inf))
     x0s = x_all[order[: min(n_starts, x_all.shape[0])]]
     # BFGS starts with a unit inverse Hessian: scale f (which grows as 1/sigma^2) to O(1).
     f_best = f_all[order[0]]
-    f_scale = jax.lax.stop_gradient(jnp.where(jnp.isfinite(f_best), jnp.maximum(1.0, jnp.abs(f_best)), 1.0))
-    xs = jax.vmap(bfgs)(x0s)
+    f_scale = jnp.where(jnp.isfinite(f_best), jnp.maximum(1.0, jnp.abs(f_best)), 1.0)
+    return x0s, f_scale, order[: x0s.shape[0]].astype(jnp.int32)
 
-    # Newton polish of every BFGS end point on the exact Hessian, backtracking line search.
+
+def _fit_from_start(image, noise_sigma, x0, f_scale, *, model, kwargs, key, maxiter, gtol, newton_steps, tol, boundary, **_):
+    """Stage 2 of the robust fit, for one start: NumPyro BFGS, then Newton polish and diagnosis."""
+    pb = _problem(image, noise_sigma, model, kwargs, key)
+    f, constrain = pb.f, pb.constrain
+    f_scale = jax.lax.stop_gradient(f_scale)
+
+    # BFGS only has to reach the basin of the mode; the Newton polish below gives the
+    # precision (and Minimize's own success flag is not exposed anyway).
+    opt = Minimize(method="BFGS", options={"maxiter": maxiter, "gtol": gtol})
+    state = opt.init(x0)
+    (_, _), state = opt.eval_and_update(lambda x: (f(x) / f_scale, None), state)
+    x = opt.get_params(state)
+
+    # Newton polish of the BFGS end point on the exact Hessian, backtracking line search.
     grad_f = jax.grad(f)
     hess_f = jax.hessian(f)
     alphas = 2.0 ** -jnp.arange(12.0)
@@ -340,29 +376,28 @@ def _fit_one(image, noise_sigma, *, model, kwargs, key, radii, n_angles, n_start
         new = jnp.where(quadratic, trial[0], jnp.where(better, trial[j], x))
         return (new, n_used + jnp.any(new != x).astype(jnp.int32)), None
 
-    def polish(x):
-        (x, n_iter), _ = jax.lax.scan(newton, (x, jnp.int32(0)), None, length=newton_steps)
-        return (x, n_iter) + _diagnose(constrain(x))
+    (x, n_iter), _ = jax.lax.scan(newton, (x, jnp.int32(0)), None, length=newton_steps)
+    theta = constrain(x)
+    theta_flat, _ = ravel_pytree(theta)
+    lp = pb.logp_flat(theta_flat)
+    g = jax.grad(pb.logp_flat)(theta_flat)
+    h = -jax.hessian(pb.logp_flat)(theta_flat)
+    h = 0.5 * (h + h.T)
+    status, gn, dec = _status(theta, pb.names, lp, g, h, tol, boundary)
+    return x, n_iter, theta_flat, lp, gn, dec, h, status
 
-    def logp_flat(tf):
-        return logp_theta(unravel_t(tf))
 
-    def _diagnose(theta):
-        theta_flat, _ = ravel_pytree(theta)
-        lp = logp_flat(theta_flat)
-        g = jax.grad(logp_flat)(theta_flat)
-        h = -jax.hessian(logp_flat)(theta_flat)
-        h = 0.5 * (h + h.T)
-        status, gn, dec = _status(theta, names, lp, g, h, tol, boundary)
-        return theta_flat, lp, gn, dec, h, status
-
-    xs, n_iters, flats, lps, gns, decs, hs, statuses = jax.vmap(polish)(xs)
+def _fit_pick(image, noise_sigma, ends, order, *, model, kwargs, key, edge_radii, **_):
+    """Stage 3 of the robust fit: the best end point over the starts, and the edge probe."""
+    pb = _problem(image, noise_sigma, model, kwargs, key)
+    names, transforms, f = pb.names, pb.transforms, pb.f
+    xs, n_iters, flats, lps, gns, decs, hs, statuses = ends
     # The winner: the highest log density (the global mode, even when it is a boundary
     # point: then the galaxy is flagged rather than given a lower local mode); among end
     # points of equal density (the same mode from two starts) a converged one.
     score = jnp.where(jnp.isfinite(lps), lps, -jnp.inf) + 1e-9 * (statuses == FitStatus.CONVERGED)
     w = jnp.argmax(score)
-    theta = constrain(xs[w])
+    theta = pb.constrain(xs[w])
     status = statuses[w]
     # Edge probe: if the density near |e| = 1 beats the interior mode, the global supremum is
     # on the boundary (a needle-like ML fit): flag it instead of reporting a local mode.
@@ -375,11 +410,59 @@ def _fit_one(image, noise_sigma, *, model, kwargs, key, radii, n_angles, n_start
         else:
             probes = [jnp.asarray(sg * r) for r in edge_radii for sg in (-1.0, 1.0)]
         if probes:
-            x_edge = jnp.stack([ravel_pytree({**{k: transforms[k].inv(theta[k]) for k in names}, name: transforms[name].inv(p)})[0] for p in probes])
+            m = len(probes)
+            stacked = {k: jnp.broadcast_to(theta[k], (m,) + jnp.shape(theta[k])) for k in names}
+            stacked[name] = jnp.stack(probes).astype(jnp.result_type(theta[name]))
+            x_edge = _flat_inverse(transforms, names, stacked)
             lp_edge = -jax.vmap(f)(x_edge)
             beaten = jnp.nanmax(jnp.where(jnp.isfinite(lp_edge), lp_edge, -jnp.inf)) > lps[w] + 1e-9
             status = jnp.where((status == FitStatus.CONVERGED) & beaten, FitStatus.ON_BOUNDARY, status).astype(jnp.int32)
-    return theta, flats[w], lps[w], gns[w], decs[w], hs[w], n_iters[w], order[w].astype(jnp.int32), status
+    return theta, flats[w], lps[w], gns[w], decs[w], hs[w], n_iters[w], order[w], status
+
+
+#: (galaxy, start) pairs per group in the robust fit's BFGS stage: groups run one after another
+#: (``lax.map``), the pairs of a group together (``vmap``). A batched ``while_loop`` runs until
+#: its slowest member ends, so one long fit (a needle-like ML stamp at low S/N running to
+#: ``maxiter``) would hold up the whole chunk; in groups of 8 it holds up 7 others. Measured on
+#: 128 paper stamps, 2 cores: ν = 10 MLE with 3 starts 2.7 s against 17 s for one ``vmap`` over
+#: every pair; ν = 20 MAP with 1 start 0.55 s against 0.55 s; compile time unchanged.
+START_GROUP = 8
+
+
+def _group_size(m: int) -> int:
+    """The largest power of two ``<= START_GROUP`` dividing ``m`` (no remainder group to compile)."""
+    b = 1
+    while b * 2 <= START_GROUP and m % (b * 2) == 0:
+        b *= 2
+    return b
+
+
+def _robust_batch(images, sig, *, per_gal: bool, **settings):
+    """The robust fit of a batch: candidates per galaxy (``vmap``), then BFGS, polish and
+    diagnosis over every (galaxy, start) pair in groups of :data:`START_GROUP` (a
+    ``lax.map`` over groups of a ``vmap``), then the pick per galaxy (``vmap``).
+
+    Each galaxy's result is the same as from a per-galaxy fit with its own ``vmap`` over starts
+    (to rounding); BFGS's nested while loops are batched once, not twice (a ``vmap`` over starts
+    inside the ``vmap`` over galaxies), which cuts the time to trace and compile the fit by
+    about a third."""
+    s_ax = 0 if per_gal else None
+    x0s, f_scale, order = jax.vmap(partial(_fit_starts, **settings), in_axes=(0, s_ax))(images, sig)
+    n, n_s = x0s.shape[:2]
+    m = n * n_s
+    b = _group_size(m)
+
+    def grouped(a):  # galaxy-major pairs, as x0s.reshape, in (m // b, b) groups
+        return jnp.repeat(a, n_s, axis=0).reshape((m // b, b) + a.shape[1:])
+
+    one = partial(_fit_from_start, **settings)
+    x0g = x0s.reshape((m // b, b) + x0s.shape[2:])
+    if per_gal:
+        ends = jax.lax.map(lambda a: jax.vmap(one)(*a), (grouped(images), grouped(sig), x0g, grouped(f_scale)))
+    else:
+        ends = jax.lax.map(lambda a: jax.vmap(one, in_axes=(0, None, 0, 0))(a[0], sig, a[1], a[2]), (grouped(images), x0g, grouped(f_scale)))
+    ends = jax.tree_util.tree_map(lambda a: a.reshape((n, n_s) + a.shape[2:]), ends)
+    return jax.vmap(partial(_fit_pick, **settings), in_axes=(0, s_ax, 0, 0))(images, sig, ends, order)
 
 
 # --------------------------------------------------------------------------------------
@@ -452,7 +535,7 @@ def _fit_one_fast(image, noise_sigma, *, model, kwargs, key, iterations, tol, bo
     transforms = {k: biject_to(sites[k]["fn"].support) for k in names}
     model_kw = dict(image=image, noise_sigma=noise_sigma, **kwargs)
     cands = _candidates(sites, image, (), 0, float(kwargs.get("pixel_scale", 1.0)))
-    x_cands = jnp.stack([ravel_pytree({k: transforms[k].inv(c[k]) for k in names})[0] for c in cands])
+    x_cands = _flat_inverse(transforms, names, {k: jnp.stack([c[k] for c in cands]) for k in names})
     _, unravel_x = ravel_pytree({k: transforms[k].inv(cands[0][k]) for k in names})
     _, unravel_t = ravel_pytree({k: cands[0][k] for k in names})
     d = image.ravel()
@@ -592,8 +675,11 @@ def _runner(model, kwargs, settings: dict, per_gal: bool, method: str = "robust"
     """A jitted, vmapped single-galaxy fit, cached on the model and the values of its arguments."""
     key = (id(model), _freeze(kwargs), _freeze(settings), per_gal, method)
     if key not in _RUNNERS:
-        one = partial(_fit_one if method == "robust" else _fit_one_fast, model=model, kwargs=kwargs, **settings)
-        run = jax.jit(jax.vmap(one, in_axes=(0, 0 if per_gal else None)))
+        if method == "robust":
+            run = jax.jit(partial(_robust_batch, per_gal=per_gal, model=model, kwargs=kwargs, **settings))
+        else:
+            one = partial(_fit_one_fast, model=model, kwargs=kwargs, **settings)
+            run = jax.jit(jax.vmap(one, in_axes=(0, 0 if per_gal else None)))
         if len(_RUNNERS) >= _MAX_RUNNERS:
             _RUNNERS.pop(next(iter(_RUNNERS)))
         _RUNNERS[key] = (model, run)  # holding the model keeps its id unique

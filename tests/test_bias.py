@@ -8,7 +8,7 @@ import numpyro.distributions as dist
 import pytest
 
 from numpyro_shapes import EllipticityPrior, EllipticityPrior1D, galaxy_model
-from numpyro_shapes.bias import correct, correct_global, global_bias, noise_bias, second_order_bias
+from numpyro_shapes.bias import correct, correct_global, global_bias, multivariate_second_order, noise_bias, second_order_bias
 from numpyro_shapes.errors import ShapesValueError
 from numpyro_shapes.render import flux_from_peak
 
@@ -276,3 +276,7 @@ def test_correct_flags_failed_fits(key):
     assert np.all(np.isnan(est2[1])) and np.all(np.isfinite(est2[[0, 2]]))
     direct = noise_bias(galaxy_model, {"e": fit.params["e"][0]}, noise_sigma=st.noise_sigma, flux=FLUX, prior=EllipticityPrior(0.3))
     np.testing.assert_allclose(cor.estimate[0], fit.flat[0] - direct.total, rtol=1e-10)
+    # order 2 is the multivariate transform at the estimate, term by term
+    t2 = multivariate_second_order(galaxy_model, {"e": fit.flat[2]}, noise_sigma=st.noise_sigma, flux=FLUX, prior=EllipticityPrior(0.3))
+    np.testing.assert_allclose(cor2.estimate[2], fit.flat[2] - t2.correction, rtol=1e-12)
+    np.testing.assert_allclose(cor2.noise[2], t2.first_order, rtol=1e-12)

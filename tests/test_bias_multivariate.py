@@ -309,7 +309,12 @@ def _pair_stats(x, truth, cv, ok):
     return d.mean(axis=0), d.std(axis=0, ddof=1) / np.sqrt(d.shape[0])
 
 
-@pytest.mark.parametrize("n_pairs", [800, pytest.param(6000, marks=pytest.mark.slow)])
+# Slow (73 s in the default run): the default run proves the 2-D second order exactly against
+# the implicit-function oracle (above), checks the transform term by term in
+# test_bias.py::test_correct_flags_failed_fits, and keeps the 1-D second-order Monte Carlo
+# (test_bias_second_order.py).
+@pytest.mark.slow
+@pytest.mark.parametrize("n_pairs", [800, 6000])
 def test_mc_two_component_mle_at_snr_20_second_order_removes_the_first_order_residual(key, n_pairs):
     """Issue 9's check: 2-D MLE at e = (0.3, 0), nu = 20, corrected to first and second order.
 

@@ -80,7 +80,7 @@ def nu10_stamps():
 
 @pytest.mark.parametrize("prior", [EllipticityPrior(0.3), None], ids=["MAP", "MLE"])
 def test_global_mode_matches_brute_force_grid(nu10_stamps, prior):
-    n = 150 if prior is not None else 100
+    n = 128 if prior is not None else 100  # both fit in one chunk of 128 (shared with the nu = 20 test)
     images, sigma = nu10_stamps.image[:n], float(nu10_stamps.noise_sigma)
     res = fit_map(galaxy_model, images, noise_sigma=sigma, flux=FLUX, prior=prior)
     counts = res.status_counts()
@@ -161,7 +161,9 @@ def test_no_failures_at_nu10_and_nu20(nu, n, prior):
     fast path must then match. One S/N and estimator per test, so pytest-xdist spreads them."""
     st = sims.noisy_stamps(jax.random.PRNGKey(int(nu)), jnp.tile(E_REF, (n, 1)), snr=nu)
     method = "fast" if nu < 20 else "robust"
-    res = fit_map(galaxy_model, st.image, noise_sigma=st.noise_sigma, flux=FLUX, prior=prior, batch_size=100, method=method)
+    # the robust fits at nu = 20 run in chunks of 128, as the grid test's do: one compilation
+    # (the run's persistent cache) serves both
+    res = fit_map(galaxy_model, st.image, noise_sigma=st.noise_sigma, flux=FLUX, prior=prior, batch_size=100 if method == "fast" else 128, method=method)
     counts = res.status_counts()
     failed = counts["MAX_ITERATIONS"] + counts["NOT_A_MAXIMUM"] + counts["NON_FINITE"]
     assert failed == 0, counts
@@ -242,16 +244,18 @@ def test_boundary_mode_is_flagged():
 
 def test_single_stamp_per_galaxy_noise_and_dataset(key):
     st = sims.noisy_stamps(key, sims.ring(4, 0.3), snr=30.0)
-    one = fit_map(galaxy_model, st.image[0], noise_sigma=st.noise_sigma, flux=FLUX, n_starts=1)
+    # the MAP settings of the flagging tests below: the same compiled chunk (the run's cache)
+    kw = dict(flux=FLUX, prior=EllipticityPrior(0.3), n_starts=1)
+    one = fit_map(galaxy_model, st.image[0], noise_sigma=st.noise_sigma, **kw)
     assert one.flat.shape == (1, 2) and one.hessian.shape == (1, 2, 2)
     sig = jnp.full(4, st.noise_sigma)
-    many = fit_map(galaxy_model, st.image, noise_sigma=sig, flux=FLUX, n_starts=1)
+    many = fit_map(galaxy_model, st.image, noise_sigma=sig, **kw)
     np.testing.assert_allclose(many.flat[0], one.flat[0], atol=1e-10)
     ds = many.to_dataset()
     assert ds["estimate"].dims == ("galaxy", "param") and list(ds["param"].values) == ["e[0]", "e[1]"]
     assert ds["status"].attrs["flag_meanings"].split()[0] == "CONVERGED"
     # batch_size smaller than the batch gives the same answer
-    chunked = fit_map(galaxy_model, st.image, noise_sigma=sig, flux=FLUX, batch_size=3, n_starts=1)
+    chunked = fit_map(galaxy_model, st.image, noise_sigma=sig, batch_size=3, **kw)
     np.testing.assert_allclose(chunked.flat, many.flat, atol=1e-12)
 
 
@@ -349,6 +353,14 @@ def test_fast_path_rejects_what_it_cannot_fit(key):
     res = fit_map(galaxy_model, st.image.at[1].set(jnp.nan), noise_sigma=st.noise_sigma, flux=FLUX,
                   prior=EllipticityPrior(0.3), method="fast", fallback=False, nan_policy="flag")
     assert res.status_names() == ["CONVERGED", "NON_FINITE", "CONVERGED"]
+
+
+def test_start_groups_divide_the_pairs():
+    from numpyro_shapes.fit import START_GROUP, _group_size
+
+    assert START_GROUP == 8
+    assert [_group_size(m) for m in (1, 3, 4, 96, 100, 300, 4096)] == [1, 1, 4, 8, 4, 4, 8]
+    assert all(m % _group_size(m) == 0 for m in range(1, 500))
 
 
 def test_chunking_pads_to_few_compiled_lengths():
