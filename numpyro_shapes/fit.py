@@ -31,6 +31,7 @@ Every galaxy gets a :class:`FitStatus`; a failing galaxy never stops the batch.
 from __future__ import annotations
 
 import enum
+import math
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from functools import partial
@@ -431,10 +432,7 @@ START_GROUP = 8
 
 def _group_size(m: int) -> int:
     """The largest power of two ``<= START_GROUP`` dividing ``m`` (no remainder group to compile)."""
-    b = 1
-    while b * 2 <= START_GROUP and m % (b * 2) == 0:
-        b *= 2
-    return b
+    return math.gcd(m, START_GROUP)  # START_GROUP is a power of two
 
 
 def _robust_batch(images, sig, *, per_gal: bool, **settings):
