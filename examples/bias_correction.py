@@ -17,7 +17,7 @@ import numpyro_shapes as ns
 
 def main(n: int = 8, snr: float = 20.0) -> dict:
     e_true = jnp.array([0.3, 0.0])
-    flux = ns.render.flux_from_peak(e_true, 1.2)
+    flux = float(ns.render.flux_from_peak(e_true, 1.2))  # a number: a fixed model argument
     stamps = ns.sims.noisy_stamps(jax.random.PRNGKey(2), jnp.tile(e_true, (n, 1)), snr=snr)
 
     # 2-D MAP, first-order correction: e_hat - b1(e_hat) - F^-1 grad L_p(e_hat)

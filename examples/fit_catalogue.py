@@ -16,7 +16,7 @@ import numpyro_shapes as ns
 
 def main(n: int = 16, snr: float = 20.0) -> dict:
     e_true = jnp.array([0.3, 0.0])
-    flux = ns.render.flux_from_peak(e_true, 1.2)
+    flux = float(ns.render.flux_from_peak(e_true, 1.2))  # a number: a fixed model argument
     stamps = ns.sims.noisy_stamps(jax.random.PRNGKey(1), jnp.tile(e_true, (n, 1)), snr=snr)
     mle = ns.fit_map(ns.galaxy_model, stamps.image, noise_sigma=stamps.noise_sigma, flux=flux)
     map_ = ns.fit_map(

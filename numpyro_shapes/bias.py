@@ -70,10 +70,11 @@ from jax.experimental import jet
 from jax.flatten_util import ravel_pytree
 from numpyro import handlers
 
+from ._xla import jit
 from .distributions import UniformDisk
 from .expansion import SPAN_ORDER, expected_mode_series, n_distinct_multi_indices
 from .errors import ShapesValueError, check_positive, require_x64
-from .fit import MapFit, _freeze, gaussian_observation, map_chunks
+from .fit import MapFit, _freeze, _split_distributions, gaussian_observation, map_chunks
 from .models import FREE_CHOICES
 from .render import gaussian_continuum
 
@@ -503,12 +504,12 @@ def _evaluate(kind: str, model, params: dict, obs_site: str, method: str, model_
     try:
         hash(key)
     except TypeError:  # unhashable static argument: no caching, still compiled
-        fn = jax.jit(run)
+        fn = jit(run)
     else:
         if key not in _COMPILED:
             if len(_COMPILED) >= _MAX_COMPILED:
                 _COMPILED.pop(next(iter(_COMPILED)))
-            _COMPILED[key] = jax.jit(run)
+            _COMPILED[key] = jit(run)
         fn = _COMPILED[key]
     sigma = None if sigma is None else jnp.asarray(sigma, dtype=jnp.float64)
     return fn(flat0, dyn, sigma), tuple(names)
@@ -825,16 +826,21 @@ def _terms_runner(spec, order: int):
     """A jitted, vmapped bias-term evaluator for ``spec``'s model, cached like the fit runners
     (on the model and the values of its arguments), so repeated ``correct`` calls on catalogues
     of the same model reuse one compilation."""
-    key = (id(spec.model), _freeze(spec.model_kwargs), spec.names, spec.shapes, int(order))
+    traced, static = _split_distributions(spec.model_kwargs)
+    key = (id(spec.model), _freeze(static), tuple(sorted(traced)), spec.names, spec.shapes, int(order))
     if key not in _TERM_RUNNERS:
-        kwargs = dict(spec.model_kwargs)
         template = {n: jnp.zeros(s) for n, s in zip(spec.names, spec.shapes)}
         _, unravel = ravel_pytree(template)
-        fn = jax.jit(jax.vmap(lambda f, s: _terms_of_order(order, spec.model, unravel(f), noise_sigma=s, **kwargs)))
+
+        def terms(flat, sigma, dists):
+            return _terms_of_order(order, spec.model, unravel(flat), noise_sigma=sigma, **static, **dists)
+
+        fn = jit(jax.vmap(terms, in_axes=(0, 0, None)))
         if len(_TERM_RUNNERS) >= _MAX_TERM_RUNNERS:
             _TERM_RUNNERS.pop(next(iter(_TERM_RUNNERS)))
         _TERM_RUNNERS[key] = (spec.model, fn)  # holding the model keeps its id unique
-    return _TERM_RUNNERS[key][1]
+    fn = _TERM_RUNNERS[key][1]
+    return lambda flat, sigma: fn(flat, sigma, traced)
 
 
 #: Working-set budget (array elements) of one chunk of multivariate second-order terms.
@@ -962,7 +968,7 @@ def global_bias(
         raise ShapesValueError(f"params must be a batch with one leading length for every site, got shapes {[jnp.shape(v) for v in params.values()]}")
     if order not in (1, 2):
         raise ShapesValueError(f"order must be 1 or 2, got {order!r}")
-    terms = jax.jit(jax.vmap(lambda p: _terms_of_order(order, model, p, obs_site=obs_site, **model_kwargs)))(params)
+    terms = jit(jax.vmap(lambda p: _terms_of_order(order, model, p, obs_site=obs_site, **model_kwargs)))(params)
     return _average(_bias_of_order(terms, order), weights)
 
 

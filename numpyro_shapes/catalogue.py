@@ -56,6 +56,7 @@ from typing import Any, Callable, Iterator, NamedTuple, Sequence
 
 import numpy as np
 
+from ._xla import jit
 from .errors import ShapesShapeError, ShapesValueError, require_x64
 from .fit import FitStatus
 
@@ -735,7 +736,7 @@ def _model_snr(fit) -> np.ndarray:
             loc, scale, w, _ = gaussian_observation(spec.model, unravel(flat), "image", noise_sigma=sig, **kwargs)
             return jnp.sqrt(jnp.sum(w * (loc / scale) ** 2))
 
-        _SNR_RUNNERS[key] = (spec.model, jax.jit(jax.vmap(one)))
+        _SNR_RUNNERS[key] = (spec.model, jit(jax.vmap(one)))
     run = _SNR_RUNNERS[key][1]
     return np.asarray(map_chunks(run, (jnp.asarray(fit.flat), jnp.asarray(fit.noise_sigma)), int(fit.flat.shape[0])))
 

@@ -60,6 +60,7 @@ from numpyro.distributions.distribution import Distribution
 from numpyro.distributions.transforms import ParameterFreeTransform, Transform, biject_to
 from numpyro.distributions.util import validate_sample
 
+from ._xla import jit
 from .errors import ShapesShapeError, check_positive
 
 __all__ = [
@@ -99,7 +100,7 @@ def _alternating_series(z: Array, coeffs: np.ndarray) -> Array:
     return powers @ jnp.asarray(coeffs, z.dtype)
 
 
-@partial(jax.jit, static_argnames=("n_max",))
+@partial(jit, static_argnames=("n_max",))
 def _exp_moments(x: Array, n_max: int) -> list[Array]:
     r"""$m_n(x) = \int_0^1 s^n e^{-x s} ds$ for $n = 0..n_\max$, for $x \ge 0$.
 
@@ -119,7 +120,7 @@ def _exp_moments(x: Array, n_max: int) -> list[Array]:
     return [jnp.where(small, series[..., n], closed[n]) for n in range(n_max + 1)]
 
 
-@partial(jax.jit, static_argnames=("n_max",))
+@partial(jit, static_argnames=("n_max",))
 def _gauss_moments(b: Array, n_max: int) -> list[Array]:
     r"""$h_n(b) = \int_0^1 s^{2n} e^{-b s^2} ds$ for $n = 0..n_\max$, for $b \ge 0$.
 
@@ -271,7 +272,7 @@ def _transform_to_unit_disk(constraint: _UnitDisk) -> Transform:
     return RadialTanhTransform()
 
 
-@jax.jit
+@jit
 def _log_prob_2d(value: Array, sigma_e: Array) -> Array:
     t = 0.5 / sigma_e**2
     m0, m1 = _exp_moments(t, 1)
@@ -282,7 +283,7 @@ def _log_prob_2d(value: Array, sigma_e: Array) -> Array:
     return jnp.where(inside, lp, -jnp.inf)
 
 
-@jax.jit
+@jit
 def _log_prob_1d(value: Array, sigma_e: Array) -> Array:
     b = 0.5 / sigma_e**2
     h0, h1 = _gauss_moments(b, 1)
@@ -305,13 +306,13 @@ def _on_disk(u: Array, sample: Array) -> Array:
     return jnp.stack([rad * jnp.cos(theta), rad * jnp.sin(theta)], axis=-1)
 
 
-@partial(jax.jit, static_argnames=("shape", "dtype"))
+@partial(jit, static_argnames=("shape", "dtype"))
 def _sample_uniform_disk(key: Array, shape: tuple[int, ...], dtype: Any) -> Array:
     w = random.uniform(key, (2,) + shape, dtype)
     return _on_disk(w[0], w[1])
 
 
-@partial(jax.jit, static_argnames=("shape",))
+@partial(jit, static_argnames=("shape",))
 def _sample_ellipticity(key: Array, sigma_e: Array, shape: tuple[int, ...]) -> Array:
     r"""$u \propto (1-u)e^{-tu}$ by truncated-exponential proposals accepted w.p. $1-u$."""
     dtype = sigma_e.dtype
@@ -328,7 +329,7 @@ def _sample_ellipticity(key: Array, sigma_e: Array, shape: tuple[int, ...]) -> A
     return _on_disk(u, random.uniform(k_theta, shape, dtype))
 
 
-@partial(jax.jit, static_argnames=("shape",))
+@partial(jit, static_argnames=("shape",))
 def _sample_ellipticity_1d(key: Array, sigma_e: Array, shape: tuple[int, ...]) -> Array:
     r"""$x \propto (1-x^2)e^{-bx^2}$ on $(-1,1)$: Box–Muller normal (σ<1) or uniform proposals."""
     dtype = sigma_e.dtype

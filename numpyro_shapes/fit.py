@@ -48,6 +48,7 @@ from numpyro.infer.initialization import init_to_median
 from numpyro.infer.util import log_density
 from numpyro.optim import Minimize
 
+from ._xla import jit
 from .errors import ShapesShapeError, ShapesValueError, check_image, check_positive, require_x64
 
 __all__ = [
@@ -669,19 +670,43 @@ _RUNNERS: dict = {}
 _MAX_RUNNERS = 32
 
 
+def _split_distributions(kwargs: dict) -> tuple[dict, dict]:
+    """Model arguments that are Distributions with array parameters (passed to the compiled fit
+    as traced pytrees, so priors that differ only in their parameters, e.g. ``σ_e = 0.3`` and
+    ``0.2``, share one compilation) vs the rest (static: part of the compilation key, since a
+    model may need their concrete values, as ``galaxy_model`` does with a fixed ``size``)."""
+    traced, static = {}, {}
+    for k, v in kwargs.items():
+        leaves = jax.tree_util.tree_leaves(v) if isinstance(v, numpyro.distributions.Distribution) else None
+        if leaves is not None and all(isinstance(a, (jax.Array, np.ndarray)) and not isinstance(a, jax.core.Tracer) for a in leaves):
+            traced[k] = v
+        else:
+            static[k] = v
+    return traced, static
+
+
 def _runner(model, kwargs, settings: dict, per_gal: bool, method: str = "robust"):
-    """A jitted, vmapped single-galaxy fit, cached on the model and the values of its arguments."""
-    key = (id(model), _freeze(kwargs), _freeze(settings), per_gal, method)
+    """A jitted, vmapped single-galaxy fit ``run(images, sig)``, compiled once per model, static
+    arguments and settings (cached on their values); Distribution arguments are traced."""
+    traced, static = _split_distributions(kwargs)
+    key = (id(model), _freeze(static), tuple(sorted(traced)), _freeze(settings), per_gal, method)
     if key not in _RUNNERS:
         if method == "robust":
-            run = jax.jit(partial(_robust_batch, per_gal=per_gal, model=model, kwargs=kwargs, **settings))
+
+            def run(images, sig, dists):
+                return _robust_batch(images, sig, per_gal=per_gal, model=model, kwargs={**static, **dists}, **settings)
+
         else:
-            one = partial(_fit_one_fast, model=model, kwargs=kwargs, **settings)
-            run = jax.jit(jax.vmap(one, in_axes=(0, 0 if per_gal else None)))
+
+            def run(images, sig, dists):
+                one = partial(_fit_one_fast, model=model, kwargs={**static, **dists}, **settings)
+                return jax.vmap(one, in_axes=(0, 0 if per_gal else None))(images, sig)
+
         if len(_RUNNERS) >= _MAX_RUNNERS:
             _RUNNERS.pop(next(iter(_RUNNERS)))
-        _RUNNERS[key] = (model, run)  # holding the model keeps its id unique
-    return _RUNNERS[key][1]
+        _RUNNERS[key] = (model, jit(run))  # holding the model keeps its id unique
+    run = _RUNNERS[key][1]
+    return lambda images, sig: run(images, sig, traced)
 
 
 def _spec_of(model, kwargs, image, noise_sigma, key) -> FitSpec:

@@ -71,6 +71,7 @@ from numpyro import handlers
 from numpyro.distributions import Distribution
 from numpyro.infer import MCMC, NUTS, init_to_uniform, init_to_value
 
+from ._xla import jit
 from .distributions import EllipticityPrior, UniformDisk
 from .errors import (
     ShapesShapeError,
@@ -448,7 +449,7 @@ def _diagnostics_runner(fit_sigma: bool, population, correct: bool):
             one = partial(_galaxy_diagnostics, fit_sigma=fit_sigma, sigma_fixed=sigma_fixed, population=population, correct=correct)
             return jax.vmap(one, in_axes=(0, 0, 0, None))(e, lw, li, theta)
 
-        return jax.jit(run)
+        return jit(run)
 
     return _cached(("diag", fit_sigma, population, correct), build)
 
@@ -884,7 +885,7 @@ def _objective_runner(fit_sigma: bool, g_prior_kind: str, population, correct: b
             v, gr = jax.value_and_grad(f)(theta, *args)
             return v, gr, jax.hessian(f)(theta, *args)
 
-        return jax.jit(vgh)
+        return jit(vgh)
 
     return _cached(("newton", fit_sigma, g_prior_kind, population, correct), build)
 

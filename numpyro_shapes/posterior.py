@@ -39,6 +39,7 @@ from numpyro.distributions.transforms import biject_to
 from numpyro.infer.hmc import hmc
 from numpyro.infer.util import log_density
 
+from ._xla import jit
 from .errors import ShapesShapeError, ShapesValueError, check_positive, require_x64
 from .fit import FitStatus, MapFit, _freeze, _latent_sites, fit_map, map_chunks
 
@@ -530,7 +531,7 @@ def _sampler(method: str, model, kwargs: dict, settings: dict, flat: _Flat):
 
         if len(_RUNNERS) >= _MAX_RUNNERS:
             _RUNNERS.pop(next(iter(_RUNNERS)))
-        _RUNNERS[cache_key] = (model, jax.jit(jax.vmap(per_galaxy, in_axes=(0, 0, 0, 0, 0, None))))
+        _RUNNERS[cache_key] = (model, jit(jax.vmap(per_galaxy, in_axes=(0, 0, 0, 0, 0, None))))
     return _RUNNERS[cache_key][1]
 
 
@@ -778,7 +779,7 @@ def check_consistency(
     ss = _group(idata, "sample_stats")
     lpd = np.moveaxis(np.asarray(ss["log_density"].values), 2, 0).reshape(n, -1)
     best = t[np.arange(n), np.argmax(np.where(np.isfinite(lpd), lpd, -np.inf), -1)]
-    refined = np.asarray(map_chunks(jax.jit(jax.vmap(lambda t0, im, s: _refine(lp_fn, t0, im, s))), (jnp.asarray(best), imgs, sig), batch_size))
+    refined = np.asarray(map_chunks(jit(jax.vmap(lambda t0, im, s: _refine(lp_fn, t0, im, s))), (jnp.asarray(best), imgs, sig), batch_size))
     mu, cov = _weighted_cov(t, lw)
     sd = np.sqrt(np.maximum(np.diagonal(cov, axis1=1, axis2=2), 1e-300))
     dist = np.max(np.abs(refined - t_map) / sd, -1)

@@ -45,6 +45,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from ._xla import jit
 from .bias import Corrected, noise_bias
 from .distributions import EllipticityPrior, EllipticityPrior1D
 from .errors import ShapesShapeError, ShapesValueError, check_ellipticity, check_positive, is_concrete
@@ -737,7 +738,7 @@ def predicted_bias(
         zero = jnp.zeros(2, dtype=es.dtype)
         return bias_fn(es), jax.jacfwd(lensed_bias)(zero)
 
-    b0, db = jax.jit(jax.vmap(one))(e_s)
+    b0, db = jit(jax.vmap(one))(e_s)
     m = jnp.einsum("n,nij->ij", w, db) / r
     c = jnp.einsum("n,ni->i", w, b0) / r
     return PredictedBias(m, c)

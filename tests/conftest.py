@@ -20,6 +20,8 @@ _CACHE_ENV = "NUMPYRO_SHAPES_TEST_JAX_CACHE_DIR"
 
 
 def pytest_configure(config):
+    if not hasattr(config, "workerinput"):
+        _cpu_options_everywhere()
     if os.environ.get("NUMPYRO_SHAPES_TEST_JAX_CACHE", "1") == "0":
         return
     if not hasattr(config, "workerinput") and _CACHE_ENV not in os.environ:
@@ -31,6 +33,20 @@ def pytest_configure(config):
     if path:
         jax.config.update("jax_compilation_cache_dir", path)
         jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
+
+
+def _cpu_options_everywhere() -> None:
+    """The package compiles its own programs with ``numpyro_shapes._xla.CPU_COMPILER_OPTIONS``
+    (faster to compile and to run here); NumPyro's own jitted functions (``MCMC`` in the
+    hierarchical and model tests) get the same options through ``XLA_FLAGS``, set by the
+    controller before any worker (or subprocess) starts, only where this jaxlib accepts them."""
+    from numpyro_shapes import _xla
+
+    opts = _xla.compiler_options()
+    flags = os.environ.get("XLA_FLAGS", "")
+    extra = [f"--{k}={str(v).lower()}" for k, v in opts if f"--{k}=" not in flags]
+    if extra:
+        os.environ["XLA_FLAGS"] = " ".join([flags] + extra).strip()
 
 
 def pytest_unconfigure(config):

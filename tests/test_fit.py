@@ -379,3 +379,30 @@ def test_chunking_pads_to_few_compiled_lengths():
     out = map_chunks(run, (a, jnp.arange(70.0)), 32)
     assert set(seen) == {32}  # the short last chunk is padded, not compiled at a new length
     np.testing.assert_array_equal(out["s"], a.sum(axis=1) + jnp.arange(70.0))
+
+
+def test_priors_differing_only_in_sigma_e_share_one_compiled_fit(key):
+    """A prior's parameters are traced arguments of the compiled fit: prior B (sigma_e = 0.2)
+    reuses prior A's program (0.3), and its modes are B's own: the gradient of B's log posterior,
+    evaluated independently with a concrete prior, vanishes there (Newton decrement < 1e-12)."""
+    from numpyro_shapes import fit as fit_mod
+    from numpyro_shapes.bias import correct, noise_bias
+
+    st = sims.noisy_stamps(key, jnp.tile(E_REF, (8, 1)), snr=20.0)
+    n0 = len(fit_mod._RUNNERS)
+    fits = {s: fit_map(galaxy_model, st.image, noise_sigma=st.noise_sigma, flux=FLUX, prior=EllipticityPrior(s), method="fast", fallback=False)
+            for s in (0.3, 0.2)}
+    assert len(fit_mod._RUNNERS) - n0 <= 1  # one cached program for both priors
+    for s, f in fits.items():
+        assert np.all(np.asarray(f.converged))
+        for i in range(8):
+            kw = dict(image=st.image[i], noise_sigma=st.noise_sigma, flux=FLUX, prior=EllipticityPrior(s))
+            g = jax.grad(lambda e: log_density(galaxy_model, (), kw, {"e": e})[0])(f.params["e"][i])
+            assert float(g @ jnp.linalg.solve(f.hessian[i], g)) < 1e-12, (s, i)
+    mod = {s: np.linalg.norm(np.asarray(f.params["e"]), axis=1) for s, f in fits.items()}
+    assert mod[0.2].mean() < mod[0.3].mean()  # the narrower prior pulls harder towards e = 0
+    # correct() on prior B's fits subtracts prior B's bias terms (its evaluator is shared too)
+    correct(fits[0.3])
+    cor = correct(fits[0.2])
+    direct = noise_bias(galaxy_model, {"e": fits[0.2].params["e"][0]}, noise_sigma=st.noise_sigma, flux=FLUX, prior=EllipticityPrior(0.2))
+    np.testing.assert_allclose(cor.estimate[0], fits[0.2].flat[0] - direct.total, rtol=1e-10)

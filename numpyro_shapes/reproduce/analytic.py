@@ -51,6 +51,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from .._xla import jit
 from .. import shear
 from ..bias import continuum_galaxy_model, second_order_bias
 from ..distributions import EllipticityPrior1D
@@ -133,7 +134,7 @@ def _evaluator(kind: str, free: str, with_shear: bool) -> Callable:
         (_, t), (d, _) = jax.jvp(lensed, (jnp.zeros_like(x),), (jnp.ones_like(x),))
         return t, d  # only the six terms' tangents are used: the rest is dead code to XLA
 
-    return jax.jit(jax.vmap(one, in_axes=(0, None)))
+    return jit(jax.vmap(one, in_axes=(0, None)))
 
 
 def _run(fn: Callable, xs: np.ndarray, sigma: float, chunk: int, bar) -> tuple:

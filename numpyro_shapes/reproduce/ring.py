@@ -60,6 +60,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from .._xla import jit
 from .. import bias, shear, sims
 from ..distributions import EllipticityPrior
 from ..errors import require_x64
@@ -178,7 +179,7 @@ def _stamp_maker() -> Callable:
             scale = FLUX0 / flux
             return (clean + sigma * nz) * scale[:, None, None], sigma * scale, e_true
 
-        _STAMP_MAKERS[order] = jax.jit(make)
+        _STAMP_MAKERS[order] = jit(make)
     return _STAMP_MAKERS[order]
 
 
@@ -187,6 +188,7 @@ def _stamp_maker() -> Callable:
 # --------------------------------------------------------------------------------------
 
 _EVALUATORS: dict = {}
+_BIAS_JIT: dict = {}
 
 
 def bias_evaluator(prior_sigma: float | None) -> Callable[[jax.Array, jax.Array], jax.Array]:
@@ -195,20 +197,24 @@ def bias_evaluator(prior_sigma: float | None) -> Callable[[jax.Array, jax.Array]
     ``f(e (n, 2), sigma (n,)) -> (n, 2)``: the terms of
     :func:`~numpyro_shapes.bias.noise_bias` of :func:`~numpyro_shapes.models.galaxy_model`
     (``free="e"``, ``flux=FLUX0``, the estimator's prior), exactly what
-    :func:`~numpyro_shapes.bias.correct` subtracts for these fits, compiled once per estimator
-    and called on fixed-length chunks. By flux/noise invariance, the bias
+    :func:`~numpyro_shapes.bias.correct` subtracts for these fits, compiled once for the MLE
+    and once for all prior widths ($\sigma_e$ is an argument of the compiled function, so MAP A
+    and MAP B share it) and called on fixed-length chunks. By flux/noise invariance, the bias
     of a galaxy of true flux $S$ and noise $\sigma_n$ is ``f(e, sigma_n * FLUX0 / S)``.
     """
     key = None if prior_sigma is None else float(prior_sigma)
     if key not in _EVALUATORS:
-        prior = None if key is None else EllipticityPrior(key)
-
-        def one(e, s):
-            t = bias.noise_bias(galaxy_model, {"e": e}, noise_sigma=s, flux=FLUX0, prior=prior, free="e")
-            return t.first_order + t.prior
-
-        _EVALUATORS[key] = jax.jit(jax.vmap(one))
+        # one compilation for every prior width: sigma_e is an argument, not a constant
+        fn = _BIAS_JIT.setdefault(key is None, jit(jax.vmap(_bias_one, in_axes=(0, 0, None))))
+        sigma_e = None if key is None else jnp.asarray(key, dtype=jnp.float64)
+        _EVALUATORS[key] = lambda e, s: fn(e, s, sigma_e)
     return _EVALUATORS[key]
+
+
+def _bias_one(e, s, sigma_e):
+    prior = None if sigma_e is None else EllipticityPrior(sigma_e)
+    t = bias.noise_bias(galaxy_model, {"e": e}, noise_sigma=s, flux=FLUX0, prior=prior, free="e")
+    return t.first_order + t.prior
 
 
 def _chunked(fn: Callable, e: jax.Array, s: jax.Array, chunk: int) -> np.ndarray:

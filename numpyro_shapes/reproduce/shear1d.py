@@ -48,6 +48,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from .._xla import jit
 from .. import shear, sims
 from ..distributions import EllipticityPrior1D
 from ..errors import require_x64
@@ -149,7 +150,7 @@ def population_base(n_base: int, sigma_e: float = SIGMA_E) -> np.ndarray:
 _BLOCK = 65536
 
 
-@jax.jit
+@jit
 def _newton_quantiles(x: jax.Array, q: jax.Array, sigma_e: jax.Array) -> jax.Array:
     prior = EllipticityPrior1D(sigma_e)
     for _ in range(4):
@@ -164,7 +165,7 @@ def _simulator(order: int):
     (peak 1 at the lensed ``e``, quadrature ``order``) plus ``sigma`` times the unit noise."""
     setup = sims.PAPER
 
-    @jax.jit
+    @jit
     def simulate(e_base, start, key, sigma, g):
         e_s, nz = paired_units_1d(e_base, _noise(key, start, e_base.shape[0], setup.shape))
         e1 = _lens1(e_s, g)
@@ -232,7 +233,7 @@ def estimator_summary(e_true: np.ndarray, cats: dict[str, np.ndarray], valid: np
 _PAIRS = (("pg", "raw"), ("gl", "raw"), ("pg", "gl"))
 
 
-@functools.partial(jax.jit, static_argnums=3)
+@functools.partial(jit, static_argnums=3)
 def _mb(e: jax.Array, reference: jax.Array, valid: jax.Array, responsivity: float) -> shear.ShearBias:
     """``shear.multiplicative_bias`` at the single shear ``(G, 0)``, units of 4, compiled once per shape."""
     return shear.multiplicative_bias(np.array([[G, 0.0]]), e, responsivity, valid=valid, reference=reference, group_size=4)

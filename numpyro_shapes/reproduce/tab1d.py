@@ -79,6 +79,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax.experimental import jet
 
+from .._xla import jit
 from ..bias import PixelSums, second_order_gaussian
 from ..distributions import EllipticityPrior1D
 from ..errors import ShapesShapeError, ShapesValueError, check_positive, require_x64
@@ -144,7 +145,7 @@ def taylor_coefficients(nodes: jax.Array, component: int, setup: sims.Setup, qua
         y0, ys = jet.jet(f, (x,), ((jnp.ones_like(x),) + (jnp.zeros_like(x),) * (order - 1),))
         return jnp.stack([y0, *ys]) / fact[:, None]
 
-    return jax.jit(jax.vmap(one))(jnp.asarray(nodes, dtype=jnp.float64))
+    return jit(jax.vmap(one))(jnp.asarray(nodes, dtype=jnp.float64))
 
 
 def _default_quad_order(component: int, setup: sims.Setup, e_max: float) -> int:
@@ -353,7 +354,7 @@ def _refine(d, sf, s2f, g0, w_prior, inv2s2, tab, n_inner: int, max_visits: int)
     return e, f, gr, h, boundary, done
 
 
-@partial(jax.jit, static_argnames=("n_inner", "max_visits"))
+@partial(jit, static_argnames=("n_inner", "max_visits"))
 def _fit_chunk(images, sigma, flux, w_prior, inv2s2, log_norm, coef, sq, nodes, lo, hi, dt, t_max, *, n_inner=10, max_visits=8):
     b, p = images.shape
     finite = jnp.all(jnp.isfinite(images), axis=1)
@@ -657,7 +658,7 @@ def _prior_derivs(e, sigma_e):
     return l1, l2, l3
 
 
-@jax.jit
+@jit
 def _bias_eval(e, scale2, nodes, poly, width, dt, t_max, sigma_e, flat):
     n_cells = poly.shape[0]
     t = jnp.arctanh(jnp.clip(e, -1.0 + 1e-16, 1.0 - 1e-16))
