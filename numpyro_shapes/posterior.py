@@ -501,11 +501,13 @@ def sample(
         settings = dict(num_draws=int(num_draws), df=float(df), scale=float(scale))
     run = _sampler(method, model, model_kwargs, settings, flat)
     bs = 32 if batch_size is None else int(batch_size)
-    # Chunks run one after the other: the same sampler program executing at once from two
-    # threads wedged XLA's CPU runtime for good (jax 0.10.2, reproducibly on the 6-parameter
-    # model with laplace-is, 256 stamps: both threads parked in block_until_ready at 13 % CPU,
-    # with or without --xla_cpu_multi_thread_eigen=false).
-    threads = 1
+    # Chunks run from two threads, as fit_map's do. Under jax 0.10.2 the same sampler program
+    # executing at once from two threads wedged XLA's CPU runtime for good (the 6-parameter
+    # model with laplace-is, 256 stamps: both threads parked in block_until_ready at 13 % CPU),
+    # the batched-LAPACK pool deadlock for which pyproject.toml excludes jax 0.10.x
+    # (tests/test_platform.py). Under 0.9.2 that case runs (2.0 s) and 2-parameter laplace-is
+    # on 1000 galaxies goes from 191-215 to 229-287 galaxies/s (docs/posterior.md).
+    threads = 2
     out = map_chunks(lambda *a: run(*a, key), (imgs, sig, fit.flat, fit.hessian, jnp.arange(n)), bs, threads=threads)
     out = {k: np.asarray(v) for k, v in out.items()}
     return _assemble(method, flat, fit, out, r_hat_max=r_hat_max, ess_min=ess_min, k_max=k_max, num_chains=int(num_chains), model_kwargs=model_kwargs)
