@@ -205,7 +205,9 @@ def bias_evaluator(prior_sigma: float | None) -> Callable[[jax.Array, jax.Array]
     key = None if prior_sigma is None else float(prior_sigma)
     if key not in _EVALUATORS:
         # one compilation for every prior width: sigma_e is an argument, not a constant
-        fn = _BIAS_JIT.setdefault(key is None, jit(jax.vmap(_bias_one, in_axes=(0, 0, None))))
+        if (key is None) not in _BIAS_JIT:
+            _BIAS_JIT[key is None] = jit(jax.vmap(_bias_one, in_axes=(0, 0, None)))
+        fn = _BIAS_JIT[key is None]
         sigma_e = None if key is None else jnp.asarray(key, dtype=jnp.float64)
         _EVALUATORS[key] = lambda e, s: fn(e, s, sigma_e)
     return _EVALUATORS[key]
