@@ -5,15 +5,16 @@ EllipticityPrior(0.3); a constant shear. Stage 1: per-galaxy draws of the lensed
 interim prior EllipticityPrior(0.3) with ``posterior.sample(method="laplace-is")`` on the
 generative model (size and peak brightness I0 = 1 fixed, the flux following e; see MODEL);
 stage 2:
-``hierarchical.shear_posterior`` (NUTS) and ``hierarchical.shear_laplace`` (Newton mode).
+``hierarchical.shear_posterior`` (NUTS), ``hierarchical.shear_laplace`` (Newton mode) and
+``hierarchical.shear_moments`` (posterior mean by Gauss-Hermite quadrature).
 
 Subcommands (each writes a JSON record under --out):
 
   m         paired +g/-g simulations at --snr (default 10): every base galaxy with a noise field
             n gives (e_s, +g, n), (e_s, +g, -n), (e_s, -g, n), (e_s, -g, -n). m_i =
             (g_hat(+g) - g_hat(-g))_i / (2 g_i) - 1, c = (g_hat(+g) + g_hat(-g))/2, for the
-            hierarchical posterior mean (NUTS, the same key for both catalogues, so the chains'
-            Monte Carlo noise largely cancels), the hierarchical mode, and the first-order
+            hierarchical posterior mean (by quadrature, shear_moments; and with --nuts by NUTS,
+            the same key for both catalogues), the hierarchical mode, and the first-order
             per-galaxy corrected MAP (fit_map(method="fast") + bias.correct(order=1) +
             shear.estimate) on the same fits. Errors: for the hierarchical estimators from the
             per-galaxy influence functions summed over each base galaxy's four stamps (the
@@ -23,7 +24,7 @@ Subcommands (each writes a JSON record under --out):
             -0.01): fraction of 68% and 95% equal-tailed NUTS intervals of g1 and g2 that contain
             the truth, with binomial errors (and the same for the Laplace intervals).
   timing    wall time vs n_gal of stage 1 (fit + laplace-is on real stamps) and of stage 2
-            (Newton/Laplace and NUTS, on draws replicated from the largest stage-1 run so that
+            (Newton/Laplace, quadrature moments and NUTS, on draws replicated from the largest stage-1 run so that
             only the size changes), with log-log slopes (1 = linear).
   summary   combine the coverage records and the m runs found in --dir.
 
@@ -163,7 +164,8 @@ def run_m(args) -> dict:
         t = time.perf_counter()
         with warnings.catch_warnings(record=True) as wrec:
             warnings.simplefilter("always", hierarchical.ReweightingWarning)
-            lap = hierarchical.shear_laplace(interim, None, sigma_e=SIGMA_E)
+            moments = hierarchical.shear_moments(interim, None, sigma_e=SIGMA_E)  # posterior mean by quadrature
+            lap = moments.laplace
             lap_raw = hierarchical.shear_laplace(interim, None, sigma_e=SIGMA_E, correct=False)
             post = (hierarchical.shear_posterior(interim, None, sigma_e=SIGMA_E, key=k_nuts, num_warmup=args.num_warmup,
                                                  num_samples=args.num_samples)
@@ -177,11 +179,11 @@ def run_m(args) -> dict:
             with warnings.catch_warnings():
                 warnings.simplefilter("ignore")
                 bmodes.append(hierarchical.shear_laplace(sub, None, sigma_e=SIGMA_E).mode)
-        res[sign] = dict(lap=lap, lap_raw=lap_raw, post=post, e_map=e_map, e_raw=e_raw, valid=valid, bmodes=np.asarray(bmodes),
+        res[sign] = dict(lap=lap, lap_raw=lap_raw, post=post, moments=moments, e_map=e_map, e_raw=e_raw, valid=valid, bmodes=np.asarray(bmodes),
                          t_stage1=t1, t_stage2=t2, khat_bad=int(np.sum(khat > 0.7)), warnings=[str(w.message) for w in wrec],
                          fit_failed=int(np.sum(~np.asarray(fit.converged))), ess_median=float(np.median(lap.ess)),
                          ess_min=float(np.min(lap.ess)))
-        print(f"  sign {sign:+d}: stage 1 {t1:.0f} s, stage 2 {t2:.0f} s, mode {lap.mode}, mean {None if post is None else post.mean}, "
+        print(f"  sign {sign:+d}: stage 1 {t1:.0f} s, stage 2 {t2:.0f} s, mode {lap.mode}, mean {moments.mean} (NUTS {None if post is None else post.mean}), "
               f"khat>0.7: {res[sign]['khat_bad']}, ESS median {res[sign]['ess_median']:.0f} min {res[sign]['ess_min']:.1f}", flush=True)
     out["wall_s"] = time.perf_counter() - t0
 
@@ -200,6 +202,10 @@ def run_m(args) -> dict:
     if args.nuts:
         out["hier_mean"] = paired(P["post"].mean[:2], M["post"].mean[:2], P["lap"].influence, M["lap"].influence)
         out["mcmc_stderr"] = P["post"].mcmc_stderr.tolist()
+    # the posterior mean by Gauss-Hermite quadrature: no sampler noise; its influence is the mode's (to O(1/n))
+    out["hier_mean_quadrature"] = paired(P["moments"].mean, M["moments"].mean, P["lap"].influence, M["lap"].influence)
+    out["quadrature_error"] = [P["moments"].quadrature_error.tolist(), M["moments"].quadrature_error.tolist()]
+    out["mean_minus_mode"] = [(P["moments"].mean - P["lap"].mode).tolist(), (M["moments"].mean - M["lap"].mode).tolist()]
     out["hier_mode"] = paired(P["lap"].mode, M["lap"].mode, P["lap"].influence, M["lap"].influence)
     out["hier_mode_uncorrected"] = paired(P["lap_raw"].mode, M["lap_raw"].mode, P["lap_raw"].influence, M["lap_raw"].influence)
     bm = (P["bmodes"] - M["bmodes"]) / (2 * g) - 1
@@ -310,7 +316,7 @@ def run_summary(args) -> dict:
                                     wall_s=sum(r["wall_s"] for r in recs))
     runs = [json.loads(f.read_text()) for f in sorted(d.glob("hierarchical_m_*.json"))]
     runs = [r for r in runs if r.get("design") == args.design and r.get("snr") == args.snr and r.get("draws") == args.draws]
-    for est in ("hier_mean", "hier_mode", "hier_mode_uncorrected", "hier_mode_batches", "map_corrected", "map_raw"):
+    for est in ("hier_mean", "hier_mean_quadrature", "hier_mode", "hier_mode_uncorrected", "hier_mode_batches", "map_corrected", "map_raw"):
         rs = [r[est] for r in runs if est in r and "m_err" in r[est]]
         if not rs:
             continue
@@ -337,7 +343,10 @@ def run_summary(args) -> dict:
 def run_timing(args) -> dict:
     """Stage 1 (MAP + laplace-is, real stamps) and stage 2 (Newton/Laplace and NUTS) wall time vs n_gal.
 
-    Stage 1 is timed after a warm-up call that compiles it. Stage 2 runs on draws replicated from
+    Stage 1 is timed after a warm-up that compiles it: one call on 2 048 stamps, and the robust
+    fallback (the refit of fast fits that fail) at each of its chunk lengths, which depend on the
+    number of failures; up to ``--repeat-below`` stamps each size is run twice and the second
+    call timed (a new size can compile a new chunk length). Stage 2 runs on draws replicated from
     the largest stage-1 run (only the size changes); each call is made twice where that fits
     (``--repeat-below``), the second (compiled) time is the one fitted; above it one call is made
     and its time includes the compilation (a few seconds against minutes)."""
@@ -351,16 +360,27 @@ def run_timing(args) -> dict:
         images, sig = stamps(e_true, jax.random.normal(k2, (n,) + sims.PAPER.shape), sigma)
         return images, sig, k3
 
-    images, sig, k = simulate(256, 99)
+    # warm-up: stage 1 once, and the robust fallback (refit of the fast fits that fail) at every chunk length
+    images, sig, k = simulate(2048, 99)
     t = time.perf_counter()
     stage1(images, sig, draws=args.draws, key=k)
-    print(f"  stage 1 warm-up (compile) {time.perf_counter() - t:.1f} s", flush=True)
+    prior = EllipticityPrior(SIGMA_E)
+    for b in (32, 64, 128, 256):  # the fallback's chunk lengths (failures rounded up to a power of two)
+        fit_map(galaxy_model, images[:b], noise_sigma=sig[:b], prior=prior, method="robust", batch_size=256, **MODEL)
+    out["stage1_warmup"] = {"n_gal": 2048, "s": time.perf_counter() - t}
+    print(f"  stage 1 warm-up (compile) {out['stage1_warmup']['s']:.1f} s", flush=True)
     idata = None
     for n in args.stage1_n:
         images, sig, k = simulate(n, args.seed + n)
         t = time.perf_counter()
         _, idata = stage1(images, sig, draws=args.draws, key=k)
-        row = {"n_gal": n, "s": time.perf_counter() - t}
+        row = {"n_gal": n, "first_s": time.perf_counter() - t}  # may include a compile for a new chunk length
+        if n <= args.repeat_below:
+            t = time.perf_counter()
+            _, idata = stage1(images, sig, draws=args.draws, key=k)
+            row["s"] = time.perf_counter() - t
+        else:
+            row["s"] = row["first_s"]
         out["stage1"].append(row)
         print(f"  stage 1 {json.dumps(row)}", flush=True)
     base = hierarchical.interim_samples(idata, EllipticityPrior(SIGMA_E))
@@ -371,12 +391,15 @@ def run_timing(args) -> dict:
         row = {"n_gal": n}
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
-            for label, fn in (("laplace", lambda: hierarchical.shear_laplace(sub, None, sigma_e=SIGMA_E)),
-                              ("nuts", lambda: hierarchical.shear_posterior(sub, None, sigma_e=SIGMA_E))):
+            stage2 = {"laplace": lambda: hierarchical.shear_laplace(sub, None, sigma_e=SIGMA_E),
+                      "moments": lambda: hierarchical.shear_moments(sub, None, sigma_e=SIGMA_E),
+                      "nuts": lambda: hierarchical.shear_posterior(sub, None, sigma_e=SIGMA_E)}
+            for label in args.stage2:
+                fn = stage2[label]
                 t = time.perf_counter()
                 res = fn()
                 row[f"{label}_first_s"] = time.perf_counter() - t  # includes compilation for this shape
-                if n <= args.repeat_below or label == "laplace":
+                if n <= args.repeat_below or label != "nuts":
                     t = time.perf_counter()
                     res = fn()
                     row[f"{label}_s"] = time.perf_counter() - t
@@ -389,7 +412,7 @@ def run_timing(args) -> dict:
         if args.out:  # keep what is done if a time limit stops the run
             Path(args.out).mkdir(parents=True, exist_ok=True)
             (Path(args.out) / f"timing_partial_seed{args.seed}_{args.n_gal[-1]}.json").write_text(json.dumps(out, indent=1))
-    for name, rows, keys in (("stage1", out["stage1"], ("s",)), ("stage2", out["stage2"], ("laplace_s", "nuts_s"))):
+    for name, rows, keys in (("stage1", out["stage1"], ("s",)), ("stage2", out["stage2"], tuple(f"{k}_s" for k in args.stage2))):
         if len(rows) > 1:
             ln = np.log([r["n_gal"] for r in rows])
             for kk in keys:
@@ -419,8 +442,11 @@ def main(argv=None) -> dict:
     c.add_argument("--snr", type=float, default=10.0)
     c.add_argument("--n-gal", type=int, nargs="+", default=[1000, 10000, 100000], help="stage-2 sizes")
     c.add_argument("--stage1-n", type=int, nargs="+", default=[1000, 4000, 16000], help="stage-1 sizes (stamps)")
-    c.add_argument("--repeat-below", type=int, default=30000, help="time a second (compiled) NUTS call up to this size")
+    c.add_argument("--repeat-below", type=int, default=30000,
+                   help="time a second (compiled) stage-1 and NUTS call up to this size")
     c.add_argument("--draws", type=int, default=32)
+    c.add_argument("--stage2", nargs="+", choices=["laplace", "moments", "nuts"], default=["laplace", "moments", "nuts"],
+                   help="stage-2 summaries to time")
     dd = sp.add_parser("summary")
     dd.add_argument("--dir", default="benchmarks/results")
     dd.add_argument("--snr", type=float, default=10.0, help="the m runs to combine")

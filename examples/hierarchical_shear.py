@@ -7,7 +7,8 @@ drawn from EllipticityPrior(0.3), lensed by a constant shear g and observed at S
    ``posterior.sample(method="laplace-is")`` on the generative model (size and peak brightness
    fixed, so the flux follows e);
 2. stage 2: ``hierarchical.shear_posterior`` reweights the draws by p(e | g) / interim(e) and
-   samples g with NUTS; ``hierarchical.shear_laplace`` gives the Newton mode and covariance.
+   samples g with NUTS; ``hierarchical.shear_laplace`` gives the Newton mode and covariance, and
+   ``hierarchical.shear_moments`` the posterior mean and covariance by quadrature (no sampler noise).
 
     python examples/hierarchical_shear.py                 # 32 galaxies, S/N 20, g = (0.05, -0.03)
     python examples/hierarchical_shear.py --n 2048 --snr 10
@@ -31,7 +32,8 @@ from numpyro_shapes.models import galaxy_model
 
 
 def main(n: int = 32, snr: float = 20.0, g=(0.05, -0.03), draws: int = 128, seed: int = 0) -> dict:
-    """Simulate, sample per galaxy, infer g. Returns the truth, the NUTS posterior and the Laplace summary."""
+    """Simulate, sample per galaxy, infer g. Returns the truth, the NUTS posterior, the Laplace summary and the
+    quadrature moments."""
     k_shape, k_noise, k_post, k_nuts = jax.random.split(jax.random.PRNGKey(seed), 4)
     g = jnp.asarray(g, dtype=float)
     e_true = shear.lens(sims.population(k_shape, n, 0.3), g)
@@ -43,12 +45,15 @@ def main(n: int = 32, snr: float = 20.0, g=(0.05, -0.03), draws: int = 128, seed
         warnings.simplefilter("ignore", hierarchical.ReweightingWarning)  # reported below instead
         post = hierarchical.shear_posterior(idata, interim, sigma_e=0.3, key=k_nuts)
         lap = hierarchical.shear_laplace(idata, interim, sigma_e=0.3)
+        moments = hierarchical.shear_moments(idata, interim, sigma_e=0.3)
     lo68, hi68 = post.interval(0.68).T
     print(f"{n} galaxies at S/N {snr:g}, true g = {np.asarray(g)}")
     print(f"posterior mean g = {post.mean} ± {post.stderr} (68%: [{lo68[0]:.4f}, {hi68[0]:.4f}], [{lo68[1]:.4f}, {hi68[1]:.4f}])")
     print(f"Newton mode      = {lap.mode} ± {lap.stderr}; interim Monte Carlo error {post.interim_stderr}")
+    print(f"quadrature mean  = {moments.mean} ± {moments.stderr} (NUTS - quadrature: {post.mean - moments.mean}, "
+          f"chains' error {post.mcmc_stderr})")
     print(f"reweighting ESS per galaxy: median {np.median(post.ess):.0f} of {draws}, min {post.ess.min():.1f}; R-hat {post.r_hat}")
-    return {"g": np.asarray(g), "posterior": post, "laplace": lap, "idata": idata}
+    return {"g": np.asarray(g), "posterior": post, "laplace": lap, "moments": moments, "idata": idata}
 
 
 if __name__ == "__main__":

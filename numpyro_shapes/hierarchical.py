@@ -46,6 +46,11 @@ estimate moves by $C(\sum_i V_i)C$ with $C$ the posterior covariance. A
 error exceeds ``max_interim_error`` posterior standard deviations: the reweighting then needs
 more interim draws (or an interim prior closer to the population).
 
+**Summaries.** :func:`shear_posterior` samples the posterior with NUTS (ArviZ output);
+:func:`shear_laplace` gives its mode and Laplace covariance by Newton's method;
+:func:`shear_moments` its mean and covariance by Gauss–Hermite quadrature on the Laplace
+approximation, free of sampler noise (the posterior has two or three dimensions).
+
 **Joint.** :func:`joint_model` is one NumPyro model with $g$ (and optionally $\sigma_e$), the
 per-galaxy intrinsic $e_{s,i} \sim p_s(\cdot \mid \sigma_e)$, $e_i = \mathrm{lens}(e_{s,i}, g)$ and
 the pixel likelihood of :func:`~numpyro_shapes.models.galaxy_model`; sampled directly it is the
@@ -99,6 +104,8 @@ __all__ = [
     "shear_posterior",
     "ShearLaplace",
     "shear_laplace",
+    "ShearMoments",
+    "shear_moments",
     "joint_model",
     "joint_shear_posterior",
 ]
@@ -868,18 +875,27 @@ class ShearLaplace(NamedTuple):
         return np.sqrt(np.diag(self.cov))
 
 
+def _log_posterior_fn(fit_sigma: bool, g_prior_kind: str, population, correct: bool):
+    r"""``f(theta, interim, sigma_fixed, tau)``: $\sum_i \ell_i(\theta) + \log p(g)$ (flat or
+    Gaussian prior on $|g| < 1$; flat on $\sigma_e > 0$), up to a constant."""
+
+    def f(theta, interim, sigma_fixed, tau):
+        g = theta[:2]
+        s = theta[2] if fit_sigma else sigma_fixed
+        ll = jnp.sum(_log_likelihood(interim, g, s, population, correct))
+        lp = jnp.where(jnp.sum(g**2) < 1.0, 0.0, -jnp.inf)
+        if g_prior_kind == "gauss":
+            lp = lp - 0.5 * jnp.sum(g**2) / tau**2
+        return ll + lp
+
+    return f
+
+
 def _objective_runner(fit_sigma: bool, g_prior_kind: str, population, correct: bool):
     """Jitted ``(theta, interim, sigma_fixed, tau) -> (value, grad, hess)`` of the log posterior."""
 
     def build():
-        def f(theta, interim, sigma_fixed, tau):
-            g = theta[:2]
-            s = theta[2] if fit_sigma else sigma_fixed
-            ll = jnp.sum(_log_likelihood(interim, g, s, population, correct))
-            lp = jnp.where(jnp.sum(g**2) < 1.0, 0.0, -jnp.inf)
-            if g_prior_kind == "gauss":
-                lp = lp - 0.5 * jnp.sum(g**2) / tau**2
-            return ll + lp
+        f = _log_posterior_fn(fit_sigma, g_prior_kind, population, correct)
 
         def vgh(theta, *args):
             v, gr = jax.value_and_grad(f)(theta, *args)
@@ -1010,6 +1026,159 @@ def shear_laplace(
     _warn(int(np.sum(ess < min_ess)), interim.n_gal, min_ess, ierr, np.sqrt(np.diag(cov)), max_interim_error, names)
     influence = np.asarray(rw.score) @ cov
     return ShearLaplace(names, theta, cov, ierr, influence, ess, nt.value, nt.n_iter, nt.converged)
+
+
+class ShearMoments(NamedTuple):
+    r"""Posterior mean and covariance of the two-stage shear posterior by adaptive Gauss–Hermite
+    quadrature (no sampling, no Monte Carlo error from the sampler).
+
+    Attributes:
+        names: ``("g1", "g2")`` or ``("g1", "g2", "sigma_e")``.
+        mean: ``(d,)`` posterior mean.
+        cov: ``(d, d)`` posterior covariance.
+        quadrature_error: ``(d,)`` $|\bar\theta_n - \bar\theta_{n-2}|$, the change of the mean
+            from ``order - 2`` to ``order`` nodes per dimension (an upper estimate of the
+            quadrature error of ``mean``).
+        interim_stderr: ``(d,)`` Monte Carlo error of the mean from the finite interim draws
+            (delta method, :func:`shear_laplace`'s with the posterior covariance).
+        order: nodes per dimension ($n^d$ evaluations of the log posterior).
+        laplace: the :class:`ShearLaplace` result that placed the nodes (mode, Laplace
+            covariance, per-galaxy influence and ESS).
+    """
+
+    names: tuple
+    mean: np.ndarray
+    cov: np.ndarray
+    quadrature_error: np.ndarray
+    interim_stderr: np.ndarray
+    order: int
+    laplace: ShearLaplace
+
+    @property
+    def stderr(self) -> np.ndarray:
+        """``(d,)`` posterior standard deviations."""
+        return np.sqrt(np.diag(self.cov))
+
+
+def _values_runner(fit_sigma: bool, g_prior_kind: str, population, correct: bool):
+    """Jitted ``(thetas (m, d), inside (m,), interim, sigma_fixed, tau) -> (m,)`` log posterior
+    values, evaluated a few nodes at a time (``lax.map``) so that memory stays ``O(n_gal K)``."""
+
+    def build():
+        f = _log_posterior_fn(fit_sigma, g_prior_kind, population, correct)
+
+        def run(thetas, inside, interim, sigma_fixed, tau):
+            m, d = thetas.shape
+            pad = (-m) % 4
+            blocks = jnp.concatenate([thetas, jnp.broadcast_to(thetas[:1], (pad, d))]).reshape(-1, 4, d)
+            one = jax.vmap(lambda th: f(th, interim, sigma_fixed, tau))
+            vals = jax.lax.map(one, blocks).reshape(-1)[:m]
+            return jnp.where(inside, vals, -jnp.inf)
+
+        return jit(run)
+
+    return _cached(("values", fit_sigma, g_prior_kind, population, correct), build)
+
+
+def _gauss_hermite_moments(logp, mode: np.ndarray, tril: np.ndarray, order: int):
+    r"""Mean and covariance of $p(\theta) \propto e^{\log p(\theta)}$ by the tensor Gauss–Hermite
+    rule in $\theta = \hat\theta + L z$: $\int p\,h = |L|\int \phi(z)\,[p(\theta)/\phi(z)]\,h\,dz$."""
+    x, w = np.polynomial.hermite_e.hermegauss(int(order))  # weight exp(-x^2/2)
+    d = mode.size
+    z = np.stack(np.meshgrid(*([x] * d), indexing="ij"), -1).reshape(-1, d)
+    lw = np.sum(np.log(np.stack(np.meshgrid(*([w] * d), indexing="ij"), -1).reshape(-1, d)), axis=1)
+    theta = mode + z @ tril.T
+    h = lw + logp(theta) + 0.5 * np.sum(z**2, axis=1)
+    p = np.exp(h - np.max(h))
+    p /= p.sum()
+    mean = p @ theta
+    dt = theta - mean
+    return mean, np.einsum("k,ki,kj->ij", p, dt, dt)
+
+
+def shear_moments(
+    samples: Any,
+    interim_prior: Any,
+    *,
+    log_weights: Array | None = None,
+    sigma_e: float = 0.3,
+    fit_sigma_e: bool = False,
+    g_prior: float | None = None,
+    population: Callable[[Any], Distribution] | None = None,
+    correct: bool = True,
+    order: int = 10,
+    min_ess: float = 10.0,
+    max_interim_error: float = 0.25,
+) -> ShearMoments:
+    r"""Posterior mean and covariance of the shear by adaptive Gauss–Hermite quadrature.
+
+    The same posterior as :func:`shear_posterior` and :func:`shear_laplace`,
+    $\log p(\theta) = \sum_i \ell_i(\theta) + \log p(g)$, $\theta = (g_1, g_2[, \sigma_e])$.
+    With the mode $\hat\theta$ and Laplace covariance $C = LL^T$ of :func:`shear_laplace`,
+
+    $$
+    \mathrm{E}[h(\theta)] = \frac{\sum_j W_j\,h(\theta_j)}{\sum_j W_j},\qquad
+    \theta_j = \hat\theta + L z_j,\qquad
+    W_j = w_j\,\exp\!\big[\log p(\theta_j) + \tfrac12|z_j|^2\big],
+    $$
+
+    with $(z_j, w_j)$ the tensor product of the ``order``-point Gauss–Hermite rule for the weight
+    $e^{-z^2/2}$. The rule is exact when $\log p$ is quadratic and converges quickly for a
+    posterior close to Gaussian (many galaxies), so the mean carries no sampler noise: only the
+    Monte Carlo error of the interim draws (``interim_stderr``), which the mode and the NUTS mean
+    share. This is the estimator to use where the posterior mean of a large catalogue must be
+    known to a small fraction of its width (e.g. a multiplicative bias to $10^{-3}$).
+
+    Args:
+        samples: the draws, as in :func:`interim_samples` (or its output).
+        interim_prior: their interim prior, as in :func:`interim_samples`.
+        log_weights: their log weights, as in :func:`interim_samples`.
+        sigma_e: the population $\sigma_e$ (the starting value with ``fit_sigma_e``).
+        fit_sigma_e: infer $\sigma_e$ as well (flat prior on $\sigma_e > 0$).
+        g_prior: ``None`` (flat on the disk) or a Gaussian standard deviation $\tau$.
+        population: as in :func:`galaxy_log_likelihood`.
+        correct: the finite-$K$ correction.
+        order: Gauss–Hermite nodes per dimension, at least 3 ($n^d + (n-2)^d$ evaluations).
+        min_ess: warning threshold on the per-galaxy ESS, as in :func:`shear_posterior`.
+        max_interim_error: warning threshold on the interim Monte Carlo error, as in :func:`shear_posterior`.
+
+    Returns:
+        :class:`ShearMoments`.
+
+    Raises:
+        ShapesValueError: bad settings, or a log posterior that is not concave at its mode
+            (no Laplace covariance to place the nodes; use :func:`shear_posterior`).
+
+    Warns:
+        ReweightingWarning: too few interim draws.
+    """
+    if int(order) != order or int(order) < 3:
+        raise ShapesValueError(f"order must be an integer >= 3 (Gauss–Hermite nodes per dimension), got {order!r}")
+    interim = samples if isinstance(samples, InterimSamples) else interim_samples(samples, interim_prior, log_weights=log_weights)
+    lap = shear_laplace(interim, None, sigma_e=sigma_e, fit_sigma_e=fit_sigma_e, g_prior=g_prior, population=population,
+                        correct=correct, min_ess=min_ess, max_interim_error=max_interim_error)
+    if not np.all(np.isfinite(lap.cov)) or np.any(np.linalg.eigvalsh(lap.cov) <= 0):
+        raise ShapesValueError("the shear log posterior is not concave at its mode (no Laplace covariance to place the "
+                               "quadrature nodes); use shear_posterior (NUTS)")
+    fit_sigma = bool(fit_sigma_e)
+    fn = _values_runner(fit_sigma, "flat" if g_prior is None else "gauss", population, bool(correct))
+    args = (interim, jnp.asarray(float(sigma_e)), jnp.asarray(1.0 if g_prior is None else float(g_prior)))
+    mode = np.asarray(lap.mode, dtype=float)
+
+    def logp(theta):
+        inside = np.sum(theta[:, :2] ** 2, axis=1) < 1.0
+        if fit_sigma:
+            inside &= theta[:, 2] > 0
+        safe = np.where(inside[:, None], theta, mode)
+        return np.asarray(fn(jnp.asarray(safe), jnp.asarray(inside), *args))
+
+    tril = np.linalg.cholesky(lap.cov)
+    mean, cov = _gauss_hermite_moments(logp, mode, tril, int(order))
+    coarse, _ = _gauss_hermite_moments(logp, mode, tril, int(order) - 2)
+    sig_at = mode[2] if fit_sigma else float(sigma_e)
+    rw = reweighting(interim, jnp.asarray(mode[:2]), sig_at, fit_sigma_e=fit_sigma, population=population, correct=correct)
+    ierr = _interim_error(rw, cov)
+    return ShearMoments(lap.names, mean, cov, np.abs(mean - coarse), ierr, int(order), lap)
 
 
 # --------------------------------------------------------------------------------------

@@ -250,6 +250,48 @@ def test_nuts_and_laplace_match_the_exact_posterior(toy):
     assert np.all(lo < post.mean) and np.all(post.mean < hi)
 
 
+def _grid_moments(interim, centre, scale, n, half_width=7.0):
+    """Mean and covariance of the reweighted posterior (flat prior on g) on a fine n x n grid."""
+    t = np.linspace(-half_width, half_width, n)
+    G = np.stack(np.meshgrid(centre[0] + t * scale[0], centre[1] + t * scale[1], indexing="ij"), -1).reshape(-1, 2)
+    inside = np.sum(G**2, 1) < 1
+    one = jax.vmap(lambda gg, data: jnp.sum(H.log_likelihood(data, gg, SIGMA_E)), in_axes=(0, None))
+    f = jax.jit(lambda gs, data: jax.lax.map(lambda b: one(b, data), gs.reshape(n, n, 2)).reshape(-1))
+    ll = np.where(inside, np.asarray(f(jnp.asarray(np.where(inside[:, None], G, 0.0)), interim)), -np.inf)
+    p = np.exp(ll - ll.max())
+    p /= p.sum()
+    mean = p @ G
+    d = G - mean
+    return mean, np.einsum("k,ki,kj->ij", p, d, d)
+
+
+@pytest.mark.xdist_group("hierarchical_toy")  # one worker builds the toy fixture
+def test_quadrature_moments_are_those_of_the_posterior(toy):
+    """shear_moments: the Gauss-Hermite mean and covariance equal a fine grid of the same
+    reweighted posterior (to 1e-6 sd, within its own error estimate), on 8 galaxies, where the
+    posterior is skewed enough that its mode is not its mean, and on all 100; and the mean
+    equals the exact (quadrature) posterior mean within the interim Monte Carlo error."""
+    interim = toy["interim"]
+    sub = H.InterimSamples(*(x[:8] for x in interim))
+    results = []
+    for data, n in ((sub, 161), (interim, 101)):
+        mo = H.shear_moments(data, None, sigma_e=SIGMA_E)
+        results.append(mo)
+        mean, cov = _grid_moments(data, mo.laplace.mode, mo.laplace.stderr, n)
+        sd = np.sqrt(np.diag(cov))
+        assert np.all(np.abs(mo.mean - mean) < 1e-6 * sd), ((mo.mean - mean) / sd)
+        assert np.all(np.abs(mo.mean - mean) <= 10 * mo.quadrature_error + 1e-9 * sd)
+        np.testing.assert_allclose(mo.cov, cov, rtol=1e-5, atol=1e-5 * sd.max() ** 2)
+        assert mo.names == ("g1", "g2") and mo.order == 10
+    # the small posterior's mean differs from its mode by much more than the quadrature error
+    small = results[0]
+    assert np.max(np.abs(small.mean - small.laplace.mode) / small.stderr) > 1e-3
+    assert np.all(small.quadrature_error < 1e-5 * small.stderr)
+    # against the exact posterior (no interim draws): within the interim Monte Carlo error
+    assert np.all(np.abs(mo.mean - toy["grid_mean"]) < 4 * mo.interim_stderr), (mo.mean, toy["grid_mean"], mo.interim_stderr)
+    assert np.all(mo.interim_stderr < 0.1 * mo.stderr)
+
+
 def test_sigma_e_is_inferred(key):
     """sigma_e latent: the NUTS posterior covers the truth and agrees with the Newton mode."""
     k1, k2 = jax.random.split(key)
@@ -264,6 +306,11 @@ def test_sigma_e_is_inferred(key):
     err = np.sqrt(post.mcmc_stderr**2 + post.interim_stderr**2 + lap.interim_stderr**2)
     assert np.all(np.abs(post.mean - lap.mode) < 4 * err + 0.1 * post.stderr)
     assert np.all(np.abs(post.mean[:2] - g) < 4 * post.stderr[:2])
+    # the quadrature mean of the same posterior (3-D): NUTS agrees within its chains' error
+    mo = H.shear_moments(interim, None, sigma_e=0.25, fit_sigma_e=True, order=8)
+    assert mo.names == post.names
+    assert np.all(np.abs(post.mean - mo.mean) < 4 * post.mcmc_stderr), (post.mean, mo.mean, post.mcmc_stderr)
+    assert np.all(mo.quadrature_error < 0.01 * mo.stderr)
 
 
 def test_finite_sample_correction_removes_the_shrinkage(key):
@@ -424,6 +471,8 @@ def test_example_runs():
     assert np.all(np.abs(post.mean - out["g"]) < 4 * post.stderr)
     assert np.all(np.abs(post.mean - lap.mode) < 0.3 * post.stderr)  # mean - mode: O(sd / sqrt(n)) + MCMC error
     assert post.idata.reweighting["ess"].shape == (8,)
+    mo = out["moments"]  # the same posterior's mean by quadrature: NUTS agrees within its chains' error
+    assert np.all(np.abs(post.mean - mo.mean) < 4 * post.mcmc_stderr), (post.mean, mo.mean, post.mcmc_stderr)
 
 
 @pytest.mark.slow
@@ -505,6 +554,8 @@ def test_bad_input_raises_typed_errors():
         H.shear_posterior(good, None, num_samples=0)
     with pytest.raises(ShapesValueError, match="shear_posterior"):
         H.shear_laplace(good, None, sigma_e=dist.Uniform(0.1, 0.5))
+    with pytest.raises(ShapesValueError, match="order"):
+        H.shear_moments(good, None, order=2)
     with pytest.raises(ShapesValueError, match="no prior="):
         H.joint_model(jnp.zeros((2, 10, 10)), noise_sigma=0.1, peak=1.0, prior=UniformDisk())
     with pytest.raises(ShapesShapeError, match="one value per galaxy"):
