@@ -1088,7 +1088,11 @@ def _gauss_hermite_moments(logp, mode: np.ndarray, tril: np.ndarray, order: int)
     z = np.stack(np.meshgrid(*([x] * d), indexing="ij"), -1).reshape(-1, d)
     lw = np.sum(np.log(np.stack(np.meshgrid(*([w] * d), indexing="ij"), -1).reshape(-1, d)), axis=1)
     theta = mode + z @ tril.T
-    h = lw + logp(theta) + 0.5 * np.sum(z**2, axis=1)
+    lp = logp(theta)
+    if np.any(np.isnan(lp)) or not np.any(np.isfinite(lp)):
+        raise ShapesValueError("the shear log posterior is NaN (or -inf everywhere) at the quadrature nodes; check the "
+                               "draws, the interim prior and sigma_e")
+    h = lw + lp + 0.5 * np.sum(z**2, axis=1)
     p = np.exp(h - np.max(h))
     p /= p.sum()
     mean = p @ theta
@@ -1152,7 +1156,7 @@ def shear_moments(
     Warns:
         ReweightingWarning: too few interim draws.
     """
-    if int(order) != order or int(order) < 3:
+    if isinstance(order, bool) or not isinstance(order, (int, np.integer)) or int(order) < 3:
         raise ShapesValueError(f"order must be an integer >= 3 (Gauss–Hermite nodes per dimension), got {order!r}")
     interim = samples if isinstance(samples, InterimSamples) else interim_samples(samples, interim_prior, log_weights=log_weights)
     lap = shear_laplace(interim, None, sigma_e=sigma_e, fit_sigma_e=fit_sigma_e, g_prior=g_prior, population=population,
