@@ -2,8 +2,9 @@
 
 Paper setup (10x10, r = 1.2, I0 = 1, e = (0.3, 0)) at S/N 20. Times, after compilation:
   * galsim.hsm.FindAdaptiveMom on every stamp (the peer, same run, same machine);
-  * fit_map method="fast" and "robust": 2 free parameters (e), MLE and MAP; 6 free
-    parameters (e, size, flux, centroid), MAP;
+  * fit_map method="fast" and "robust": 2 free parameters (e), MLE and MAP (and the fast MAP
+    with coarse Gauss-Newton steps, coarse_kwargs={"quad_order": 4}); 6 free parameters (e,
+    size, flux, centroid), MAP;
   * bias.correct (first order) on the 2-free MAP fits, alone and fit + correction;
   * optionally (--stream N) N stamps simulated and fitted chunk by chunk, printing the
     resident memory after each chunk (bounded: it must not grow with N).
@@ -120,6 +121,8 @@ def main(argv=None) -> dict:
         cases.update({
             "fast 2-free MLE": dict(flux=flux, method="fast"),
             "fast 2-free MAP": dict(flux=flux, prior=ns.EllipticityPrior(0.3), method="fast"),
+            "fast 2-free MAP, coarse GN": dict(flux=flux, prior=ns.EllipticityPrior(0.3), method="fast",
+                                               coarse_kwargs={"quad_order": 4}),
             "fast 6-free MAP": dict(six, method="fast"),
         })
     if args.cases in ("all", "robust"):

@@ -515,7 +515,7 @@ def gaussian_observation(model: Callable, params: dict, obs_site: str = "image",
 _F_SLACK = 1e-13
 
 
-def _fit_one_fast(image, noise_sigma, *, model, kwargs, key, iterations, tol, boundary, exact_steps=1):
+def _fit_one_fast(image, noise_sigma, *, model, kwargs, key, iterations, tol, boundary, exact_steps=1, coarse=()):
     r"""One galaxy: Levenberg–Marquardt (Gauss–Newton), then exact Newton steps.
 
     Objective $f(x) = \tfrac12\sum_p w_p\,[d_p - \mu_p(T(x))]^2 - \log p(T(x))$ with
@@ -528,6 +528,12 @@ def _fit_one_fast(image, noise_sigma, *, model, kwargs, key, iterations, tol, bo
     $\delta = -(H + \lambda\,\mathrm{diag} H)^{-1}\nabla f$ is kept if $f$ decreased (judged
     on the next step's primal, so each step costs one linearisation) and $\lambda$ shrinks or
     grows tenfold. Fixed length (``lax.scan``): no data-dependent loops under ``vmap``.
+
+    ``coarse`` (``(name, value)`` pairs) overrides model arguments in the Gauss–Newton steps
+    only (e.g. a lower quadrature order of the renderer): $\mu$ there is a cheaper
+    approximation, $f$ is re-evaluated with the model as given before the exact steps, and the
+    exact steps and the diagnosis use the model as given, so the mode they converge to, its
+    Hessian and its status are those of the model itself.
     """
     sites = _latent_sites(model, kwargs, image, noise_sigma, key)
     names = tuple(sorted(sites))
@@ -543,9 +549,11 @@ def _fit_one_fast(image, noise_sigma, *, model, kwargs, key, iterations, tol, bo
         x = unravel_x(xf)
         return {k: transforms[k](x[k]) for k in names}
 
-    def observe(theta):
-        loc, scale, w, _ = gaussian_observation(model, theta, "image", **model_kw)
+    def observe(theta, kw=model_kw):
+        loc, scale, w, _ = gaussian_observation(model, theta, "image", **kw)
         return loc.ravel(), (w / scale**2).ravel()
+
+    coarse_kw = {**model_kw, **dict(coarse)}
 
     weight = observe(constrain(x_cands[0]))[1]  # fixed scale (checked by fit_map)
 
@@ -576,6 +584,7 @@ def _fit_one_fast(image, noise_sigma, *, model, kwargs, key, iterations, tol, bo
         return jnp.where(jnp.isfinite(f), f, jnp.inf), g, 0.5 * (h + h.T)
 
     mean_x = lambda xf: observe(constrain(xf))[0]  # noqa: E731
+    mean_gn = (lambda xf: observe(constrain(xf), coarse_kw)[0]) if coarse else mean_x  # noqa: E731
     lp_x = lambda xf: log_prior(constrain(xf))  # noqa: E731
 
     # starts: the moments estimate and the round galaxy; keep the better.
@@ -586,9 +595,11 @@ def _fit_one_fast(image, noise_sigma, *, model, kwargs, key, iterations, tol, bo
     eye = jnp.eye(k)
 
     def make_step(exact: bool):
+        mean_fn = mean_x if exact else mean_gn
+
         def step(carry, _):
             x_acc, f_acc, g, h, lam, x_try = carry
-            f_t, g_t, h_t = terms(mean_x, lp_x, x_try, exact)
+            f_t, g_t, h_t = terms(mean_fn, lp_x, x_try, exact)
             accept = f_t <= f_acc + _F_SLACK * jnp.maximum(1.0, jnp.abs(f_acc))  # rounding, not progress
             x_acc, f_acc, g, h = (jnp.where(accept, a, b) for a, b in ((x_try, x_acc), (f_t, f_acc), (g_t, g), (h_t, h)))
             lam = jnp.clip(jnp.where(accept, lam * 0.1, lam * 10.0), 1e-12, 1e12)
@@ -604,6 +615,10 @@ def _fit_one_fast(image, noise_sigma, *, model, kwargs, key, iterations, tol, bo
     n_gn = max(iterations - exact_steps, 0)
     if n_gn:
         carry, _ = jax.lax.scan(make_step(False), carry, None, length=n_gn)
+        if coarse:  # the accepted point's f under the model itself, so the exact steps compare like with like
+            x_acc = carry[0]
+            f_exact = 0.5 * jnp.sum(weight * (d - mean_x(x_acc)) ** 2) - lp_x(x_acc)
+            carry = (x_acc, jnp.where(jnp.isfinite(f_exact), f_exact, jnp.inf)) + carry[2:]
     if exact_steps:
         carry, _ = jax.lax.scan(make_step(True), carry, None, length=exact_steps)
     x_acc, f_acc, _, _, _, x_try = carry
@@ -736,6 +751,7 @@ def fit_map(
     iterations: int | None = None,
     exact_steps: int = 3,
     fallback: bool = True,
+    coarse_kwargs: dict | None = None,
     **model_kwargs: Any,
 ) -> MapFit:
     r"""Mode of the posterior (or likelihood) of ``model`` for one stamp or a batch.
@@ -775,6 +791,11 @@ def fit_map(
         exact_steps: exact-Hessian (Newton) steps at the end of ``method="fast"``.
         fallback: with ``method="fast"``, refit every galaxy that did not converge with
             ``method="robust"`` (so the flags are the robust path's).
+        coarse_kwargs: with ``method="fast"``, model arguments that override ``model_kwargs``
+            in the Gauss–Newton steps only, for a cheaper model far from the mode (e.g.
+            ``{"quad_order": 4}`` for :func:`~numpyro_shapes.models.galaxy_model`). The
+            exact-Hessian steps and the diagnosis use the model as given, so the mode, its
+            Hessian and its status are the model's own.
         **model_kwargs: fixed arguments of ``model`` (``flux=``, ``prior=``, ``free=``, ...).
 
     Returns:
@@ -787,6 +808,8 @@ def fit_map(
     require_x64("fit_map")
     if method not in ("robust", "fast"):
         raise ShapesValueError(f"method must be 'robust' or 'fast', got {method!r}")
+    if coarse_kwargs and method != "fast":
+        raise ShapesValueError("coarse_kwargs applies to method='fast' only")
     if iterations is not None and (int(iterations) < 1 or not 0 <= int(exact_steps) <= int(iterations)):
         raise ShapesValueError(f"need iterations >= 1 and 0 <= exact_steps <= iterations, got {iterations!r}, {exact_steps!r}")
     if nan_policy not in ("raise", "flag"):
@@ -831,7 +854,11 @@ def fit_map(
     )
     if method == "fast":
         _check_fixed_scale(model, model_kwargs, images[0], sig0, key)
-        fast = dict(key=key, iterations=int(iterations), tol=float(tol), boundary=float(boundary), exact_steps=int(exact_steps))
+        coarse = tuple(sorted(dict(coarse_kwargs or {}).items()))
+        if coarse and int(exact_steps) < 1:
+            raise ShapesValueError("coarse_kwargs needs exact_steps >= 1 (the exact steps make the mode the model's own)")
+        fast = dict(key=key, iterations=int(iterations), tol=float(tol), boundary=float(boundary), exact_steps=int(exact_steps),
+                    coarse=coarse)
         out = _run_chunks(_runner(model, model_kwargs, fast, per_gal, "fast"), images, sig, per_gal, int(batch_size))
         redo = np.flatnonzero(np.asarray(out[-1]) != FitStatus.CONVERGED)
         if fallback and redo.size:

@@ -336,6 +336,33 @@ def test_fast_path_fallback_refits_the_failures_with_the_robust_path():
     np.testing.assert_array_equal(np.asarray(fast.flat)[keep], np.asarray(bare.flat)[keep])
 
 
+def test_coarse_gauss_newton_steps_give_the_models_own_mode():
+    """coarse_kwargs={"quad_order": 4}: cheaper renders in the Gauss-Newton steps only; the mode,
+    log density, Hessian and status are the full model's (the exact steps and the diagnosis use
+    it), equal to the plain fast fit's where both converge."""
+    n = 64
+    k1, k2 = jax.random.split(jax.random.PRNGKey(2024))
+    st = sims.noisy_stamps(k2, sims.population(k1, n, 0.3), snr=20.0, flux=FLUX)
+    kw = dict(noise_sigma=st.noise_sigma, flux=FLUX, prior=EllipticityPrior(0.3), method="fast", fallback=False, batch_size=64)
+    plain = fit_map(galaxy_model, st.image, **kw)
+    coarse = fit_map(galaxy_model, st.image, coarse_kwargs={"quad_order": 4}, **kw)
+    both = np.asarray(plain.converged & coarse.converged)
+    assert both.sum() >= n - 2, (plain.status_counts(), coarse.status_counts())
+    np.testing.assert_allclose(np.asarray(coarse.flat)[both], np.asarray(plain.flat)[both], atol=1e-9)
+    np.testing.assert_allclose(np.asarray(coarse.log_density)[both], np.asarray(plain.log_density)[both], rtol=1e-12)
+    np.testing.assert_allclose(np.asarray(coarse.hessian)[both], np.asarray(plain.hessian)[both], rtol=1e-8)
+    assert np.all(np.asarray(coarse.decrement)[np.asarray(coarse.converged)] < 1e-16)
+    # the reported density is the full model's at the reported mode; the coarse model's differs
+    # there by far more than the tolerances above, so a diagnosis on it would fail them
+    def lp(**extra):
+        one = lambda img, th: log_density(galaxy_model, (), dict(image=img, noise_sigma=st.noise_sigma, flux=FLUX,  # noqa: E731
+                                                                 prior=EllipticityPrior(0.3), **extra), th)[0]
+        return np.asarray(jax.vmap(one)(st.image, coarse.params))
+
+    np.testing.assert_allclose(lp(), np.asarray(coarse.log_density), rtol=1e-12)
+    assert np.max(np.abs(lp(quad_order=4) / lp() - 1)) > 1e-9
+
+
 def _latent_scale(image=None, noise_sigma=1.0):
     s = numpyro.sample("s", dist.LogNormal(0.0, 1.0))
     numpyro.sample("image", dist.Normal(0.0, s * noise_sigma).expand(jnp.shape(image)).to_event(2), obs=image)
@@ -349,6 +376,11 @@ def test_fast_path_rejects_what_it_cannot_fit(key):
         fit_map(galaxy_model, st.image, noise_sigma=1.0, flux=FLUX, method="lbfgs")
     with pytest.raises(ShapesValueError, match="exact_steps"):
         fit_map(galaxy_model, st.image, noise_sigma=1.0, flux=FLUX, method="fast", iterations=2, exact_steps=3)
+    with pytest.raises(ShapesValueError, match="coarse_kwargs"):
+        fit_map(galaxy_model, st.image, noise_sigma=1.0, flux=FLUX, coarse_kwargs={"quad_order": 4})
+    with pytest.raises(ShapesValueError, match="coarse_kwargs"):
+        fit_map(galaxy_model, st.image, noise_sigma=1.0, flux=FLUX, method="fast", exact_steps=0,
+                coarse_kwargs={"quad_order": 4})
     # a NaN stamp is flagged, its neighbours are not touched
     res = fit_map(galaxy_model, st.image.at[1].set(jnp.nan), noise_sigma=st.noise_sigma, flux=FLUX,
                   prior=EllipticityPrior(0.3), method="fast", fallback=False, nan_policy="flag")
