@@ -1006,6 +1006,15 @@ def shear_laplace(
         ReweightingWarning: too few interim draws.
     """
     interim = samples if isinstance(samples, InterimSamples) else interim_samples(samples, interim_prior, log_weights=log_weights)
+    lap, _ = _laplace(interim, sigma_e=sigma_e, fit_sigma_e=fit_sigma_e, g_prior=g_prior, population=population,
+                      correct=correct, max_iter=max_iter, tol=tol)
+    _warn(int(np.sum(lap.ess < min_ess)), interim.n_gal, min_ess, lap.interim_stderr, lap.stderr, max_interim_error, lap.names)
+    return lap
+
+
+def _laplace(interim: InterimSamples, *, sigma_e, fit_sigma_e, g_prior, population, correct, max_iter=50,
+             tol=1e-12) -> tuple[ShearLaplace, Reweighting]:
+    """:func:`shear_laplace` without its warnings, and the reweighting diagnostics at the mode."""
     if isinstance(g_prior, Distribution) or isinstance(sigma_e, Distribution):
         raise ShapesValueError(
             "shear_laplace takes g_prior=None (flat) or a float (Gaussian sd) and a float sigma_e (with fit_sigma_e for a "
@@ -1022,10 +1031,8 @@ def shear_laplace(
     rw = reweighting(interim, jnp.asarray(theta[:2]), theta[2] if fit_sigma_e else float(sigma_e), fit_sigma_e=bool(fit_sigma_e),
                      population=population, correct=correct)
     ierr = _interim_error(rw, cov)
-    ess = np.asarray(rw.ess)
-    _warn(int(np.sum(ess < min_ess)), interim.n_gal, min_ess, ierr, np.sqrt(np.diag(cov)), max_interim_error, names)
     influence = np.asarray(rw.score) @ cov
-    return ShearLaplace(names, theta, cov, ierr, influence, ess, nt.value, nt.n_iter, nt.converged)
+    return ShearLaplace(names, theta, cov, ierr, influence, np.asarray(rw.ess), nt.value, nt.n_iter, nt.converged), rw
 
 
 class ShearMoments(NamedTuple):
@@ -1080,15 +1087,19 @@ def _values_runner(fit_sigma: bool, g_prior_kind: str, population, correct: bool
     return _cached(("values", fit_sigma, g_prior_kind, population, correct), build)
 
 
-def _gauss_hermite_moments(logp, mode: np.ndarray, tril: np.ndarray, order: int):
-    r"""Mean and covariance of $p(\theta) \propto e^{\log p(\theta)}$ by the tensor Gauss–Hermite
-    rule in $\theta = \hat\theta + L z$: $\int p\,h = |L|\int \phi(z)\,[p(\theta)/\phi(z)]\,h\,dz$."""
-    x, w = np.polynomial.hermite_e.hermegauss(int(order))  # weight exp(-x^2/2)
-    d = mode.size
+def _gauss_hermite_nodes(order: int, d: int) -> tuple[np.ndarray, np.ndarray]:
+    """``(z (m, d), log w (m,))``: the tensor ``order``-point Gauss–Hermite rule for the weight
+    $e^{-|z|^2/2}$ in ``d`` dimensions."""
+    x, w = np.polynomial.hermite_e.hermegauss(int(order))
     z = np.stack(np.meshgrid(*([x] * d), indexing="ij"), -1).reshape(-1, d)
     lw = np.sum(np.log(np.stack(np.meshgrid(*([w] * d), indexing="ij"), -1).reshape(-1, d)), axis=1)
-    theta = mode + z @ tril.T
-    lp = logp(theta)
+    return z, lw
+
+
+def _gauss_hermite_moments(z: np.ndarray, lw: np.ndarray, theta: np.ndarray, lp: np.ndarray):
+    r"""Mean and covariance of $p(\theta) \propto e^{\log p(\theta)}$ from the rule's nodes
+    $\theta = \hat\theta + L z$ and $\log p$ there:
+    $\int p\,h = |L|\int \phi(z)\,[p(\theta)/\phi(z)]\,h\,dz$."""
     if np.any(np.isnan(lp)) or not np.any(np.isfinite(lp)):
         raise ShapesValueError("the shear log posterior is NaN (or -inf everywhere) at the quadrature nodes; check the "
                                "draws, the interim prior and sigma_e")
@@ -1159,8 +1170,9 @@ def shear_moments(
     if isinstance(order, bool) or not isinstance(order, (int, np.integer)) or int(order) < 3:
         raise ShapesValueError(f"order must be an integer >= 3 (Gauss–Hermite nodes per dimension), got {order!r}")
     interim = samples if isinstance(samples, InterimSamples) else interim_samples(samples, interim_prior, log_weights=log_weights)
-    lap = shear_laplace(interim, None, sigma_e=sigma_e, fit_sigma_e=fit_sigma_e, g_prior=g_prior, population=population,
-                        correct=correct, min_ess=min_ess, max_interim_error=max_interim_error)
+    lap, rw = _laplace(interim, sigma_e=sigma_e, fit_sigma_e=fit_sigma_e, g_prior=g_prior, population=population,
+                       correct=correct)
+    _warn(int(np.sum(lap.ess < min_ess)), interim.n_gal, min_ess, lap.interim_stderr, lap.stderr, max_interim_error, lap.names)
     if not np.all(np.isfinite(lap.cov)) or np.any(np.linalg.eigvalsh(lap.cov) <= 0):
         raise ShapesValueError("the shear log posterior is not concave at its mode (no Laplace covariance to place the "
                                "quadrature nodes); use shear_posterior (NUTS)")
@@ -1169,19 +1181,18 @@ def shear_moments(
     args = (interim, jnp.asarray(float(sigma_e)), jnp.asarray(1.0 if g_prior is None else float(g_prior)))
     mode = np.asarray(lap.mode, dtype=float)
 
-    def logp(theta):
-        inside = np.sum(theta[:, :2] ** 2, axis=1) < 1.0
-        if fit_sigma:
-            inside &= theta[:, 2] > 0
-        safe = np.where(inside[:, None], theta, mode)
-        return np.asarray(fn(jnp.asarray(safe), jnp.asarray(inside), *args))
-
+    # both rules (order and order - 2, for the error estimate) in one evaluation of log p
+    rules = [_gauss_hermite_nodes(int(order), mode.size), _gauss_hermite_nodes(int(order) - 2, mode.size)]
     tril = np.linalg.cholesky(lap.cov)
-    mean, cov = _gauss_hermite_moments(logp, mode, tril, int(order))
-    coarse, _ = _gauss_hermite_moments(logp, mode, tril, int(order) - 2)
-    sig_at = mode[2] if fit_sigma else float(sigma_e)
-    rw = reweighting(interim, jnp.asarray(mode[:2]), sig_at, fit_sigma_e=fit_sigma, population=population, correct=correct)
-    ierr = _interim_error(rw, cov)
+    theta = mode + np.concatenate([z for z, _ in rules]) @ tril.T
+    inside = np.sum(theta[:, :2] ** 2, axis=1) < 1.0
+    if fit_sigma:
+        inside &= theta[:, 2] > 0
+    lp = np.asarray(fn(jnp.asarray(np.where(inside[:, None], theta, mode)), jnp.asarray(inside), *args))
+    m = rules[0][0].shape[0]
+    mean, cov = _gauss_hermite_moments(*rules[0], theta[:m], lp[:m])
+    coarse, _ = _gauss_hermite_moments(*rules[1], theta[m:], lp[m:])
+    ierr = _interim_error(rw, cov)  # the mode's reweighting diagnostics, with the posterior covariance
     return ShearMoments(lap.names, mean, cov, np.abs(mean - coarse), ierr, int(order), lap)
 
 
