@@ -5,7 +5,8 @@ Paper setup (10x10, r = 1.2, I0 = 1, e = (0.3, 0)) at S/N 20. Times, after compi
   * fit_map method="fast" and "robust": 2 free parameters (e), MLE and MAP (and the fast MAP
     with coarse Gauss-Newton steps, coarse_kwargs={"quad_order": 4}); 6 free parameters (e,
     size, flux, centroid), MAP;
-  * bias.correct (first order) on the 2-free MAP fits, alone and fit + correction;
+  * bias.correct (first order) on the 2-free MAP fits, alone and fit + correction, and the two
+    in one pass (bias.fit_and_correct);
   * optionally (--stream N) N stamps simulated and fitted chunk by chunk, printing the
     resident memory after each chunk (bounded: it must not grow with N).
 Prints galaxies/s, the ratio to hsm, compile time and failure counts.
@@ -156,6 +157,18 @@ def main(argv=None) -> dict:
         print(f"{'correct(order=1)':28s}: {rate_c:10.1f} gal/s   (first call incl. compile {t_first:.1f} s)")
         print(f"{name + ' + correct':28s}: {rate_fc:10.1f} gal/s   ratio to hsm {rate_fc / rate_hsm:7.4f}")
         out["correct"] = {"rate": rate_c, "fit_plus_correct_rate": rate_fc, "ratio": rate_fc / rate_hsm}
+        # the same fit and correction in one pass (the terms from the fit's own derivatives)
+        kw = dict(cases[name], batch_size=args.batch_size, noise_sigma=sigma)
+        jax.block_until_ready(ns.bias.fit_and_correct(ns.galaxy_model, images[: args.batch_size], **kw)[1].estimate)
+        t = time.perf_counter()
+        fused_fit, fused = ns.bias.fit_and_correct(ns.galaxy_model, images, **kw)
+        jax.block_until_ready(fused.estimate)
+        t_fused = time.perf_counter() - t
+        rate_f = args.n / t_fused
+        same = float(np.nanmax(np.abs(np.asarray(fused.estimate) - np.asarray(ns.bias.correct(res).estimate))))
+        print(f"{name + ', fit_and_correct':28s}: {rate_f:10.1f} gal/s   ratio to hsm {rate_f / rate_hsm:7.4f}   "
+              f"max |difference| from fit + correct {same:.1e}")
+        out["fit_and_correct"] = {"rate": rate_f, "ratio": rate_f / rate_hsm, "max_abs_difference": same}
     if args.cases in ("all", "fast"):
         # the cost of the second-order transform (1-D fits, as in the paper)
         one_d = dict(flux=flux, free="e1", prior=ns.EllipticityPrior1D(0.3), method="fast")

@@ -1,5 +1,6 @@
 """Noise-bias correction of MAP shapes (the paper's post-processing transform), first and second order
-(1-D as in the paper, and 2-D with the multivariate second order).
+(1-D as in the paper, and 2-D with the multivariate second order), and the fast fit with its
+first-order correction in one pass (``bias.fit_and_correct``).
 
 Run: python examples/bias_correction.py [n_galaxies]
 """
@@ -49,8 +50,14 @@ def main(n: int = 8, snr: float = 20.0) -> dict:
                                            prior=ns.EllipticityPrior(0.3))
     print(f"2-D MAP at the truth: b1 {mv.first_total}, b2 {mv.second_total}, b1[b1] {mv.bias_on_bias_total}")
     print(f"  mean second-order corrected {jnp.nanmean(cor2_2d.estimate, 0)}")
+    # for a large catalogue: the fast fit and the first-order transform in one pass (the terms
+    # come from the derivatives the fit's diagnosis already computed at the mode)
+    fast_fit, fast_cor = ns.bias.fit_and_correct(ns.galaxy_model, stamps.image, noise_sigma=stamps.noise_sigma, flux=flux,
+                                                 prior=ns.EllipticityPrior(0.3), method="fast")
+    print(f"fast fit + correction in one pass: mean corrected {jnp.nanmean(fast_cor.estimate, 0)}")
     return {"fit": fit, "corrected": cor, "at_truth": at_truth, "corrected_order2": cor2, "second_at_truth": second,
-            "nu_min": conv, "corrected_order2_2d": cor2_2d, "multivariate_at_truth": mv}
+            "nu_min": conv, "corrected_order2_2d": cor2_2d, "multivariate_at_truth": mv,
+            "fast_fit": fast_fit, "fast_corrected": fast_cor}
 
 
 if __name__ == "__main__":

@@ -58,6 +58,7 @@ paper's printed forms differ, are on the Derivations page.
 
 from __future__ import annotations
 
+import inspect
 import re
 from typing import Any, Callable, NamedTuple
 
@@ -74,7 +75,7 @@ from ._xla import jit
 from .distributions import UniformDisk
 from .expansion import SPAN_ORDER, expected_mode_series, n_distinct_multi_indices
 from .errors import ShapesValueError, check_positive, require_x64
-from .fit import MapFit, _freeze, _split_distributions, gaussian_observation, map_chunks
+from .fit import MapFit, _fit_with, _freeze, _split_distributions, fit_map, gaussian_observation, map_chunks
 from .models import FREE_CHOICES
 from .render import gaussian_continuum
 
@@ -101,6 +102,7 @@ __all__ = [
     "multivariate_second_order",
     "second_order_expansion",
     "cox_snell",
+    "fit_and_correct",
 ]
 
 
@@ -342,10 +344,11 @@ def _taylor(f: Callable, t0: jax.Array, order: int) -> jax.Array:
     """``[f(t0), f'(t0), ..., f^(order)(t0)]`` for ``f: R -> R^P``.
 
     Taylor mode (``jax.experimental.jet``, one pass) unless ``f`` uses a primitive jet has no
-    rule for, or ``lax.pow`` (its jet rule goes through ``log x``: NaN for ``x < 0``); then
-    nested ``jacfwd``.
+    rule for, ``lax.pow`` (its jet rule goes through ``log x``: NaN for ``x < 0``) or a
+    ``custom_jvp`` function (jet does not take them; the renderer's own derivative rule makes
+    nested ``jacfwd`` the faster route anyway); then nested ``jacfwd``.
     """
-    if not re.search(r"\bpow\b", str(jax.make_jaxpr(f)(t0))):
+    if not re.search(r"\bpow\b|custom_jvp_call", str(jax.make_jaxpr(f)(t0))):
         try:
             y0, ys = jet.jet(f, (t0,), ((jnp.ones_like(t0),) + (jnp.zeros_like(t0),) * (order - 1),))
             return jnp.stack([y0, *ys])
@@ -897,6 +900,51 @@ def correct(fit: MapFit, order: int = 1) -> Corrected:
     valid = fit.converged & jnp.all(jnp.isfinite(est), axis=-1)
     est = jnp.where(valid[:, None], est, jnp.nan)
     return Corrected(est, fit.flat, b, p, valid, fit.spec.flat_names, second)
+
+
+def _first_order_at_mode(theta_flat, jac, hess, weight, log_prior):
+    """The order-1 terms of :func:`correct` from the fit's own mean derivatives at the mode."""
+    b, fisher = first_order_gaussian(jac, hess, weight)
+    return b, jnp.linalg.solve(fisher, jax.grad(log_prior)(theta_flat))
+
+
+def fit_and_correct(model: Callable, images: jax.Array, *, noise_sigma: jax.Array, **kwargs: Any) -> tuple[MapFit, Corrected]:
+    r"""``fit = fit_map(...)`` and ``correct(fit, order=1)`` in one pass over the catalogue.
+
+    Same arguments and same results as the two calls (to rounding: the terms are computed in
+    another compiled program). With ``method="fast"`` the first-order terms
+    $b^{(1)} = -\tfrac12 F^{-1}\sum_p w_p\,\partial\mu_p\,\mathrm{tr}(F^{-1}\partial^2\mu_p)$ and
+    $F^{-1}\nabla L_p$ are built from the derivatives $\partial\mu_p$, $\partial^2\mu_p$ that
+    the fit's final diagnosis has already computed at the mode (:func:`first_order_gaussian`),
+    so the correction costs a few small contractions per galaxy instead of a second pass through
+    the renderer; rows refitted by the robust fallback, and every row of ``method="robust"``,
+    get their terms from :func:`correct`'s evaluator.
+
+    Args:
+        model, images, noise_sigma, kwargs: as :func:`~numpyro_shapes.fit.fit_map` (fit
+            options and the model's fixed arguments).
+
+    Returns:
+        tuple: ``(MapFit, Corrected)``.
+
+    Raises:
+        as :func:`~numpyro_shapes.fit.fit_map` and :func:`correct`.
+    """
+    require_x64("fit_and_correct")
+    if kwargs.get("method", inspect.signature(fit_map).parameters["method"].default) != "fast":
+        fit = fit_map(model, images, noise_sigma=noise_sigma, **kwargs)
+        return fit, correct(fit, order=1)
+    fit, (b, p), fast_rows = _fit_with(_first_order_at_mode, model, images, noise_sigma=noise_sigma, **kwargs)
+    b, p = np.array(b), np.array(p)
+    redo = np.flatnonzero(~fast_rows)
+    if redo.size:
+        terms = _batched_terms(fit.spec, fit.flat[redo], fit.noise_sigma[redo], 1)
+        b[redo], p[redo] = np.asarray(terms.first_order), np.asarray(terms.prior)
+    b, p = jnp.asarray(b), jnp.asarray(p)
+    est = fit.flat - b - p
+    valid = fit.converged & jnp.all(jnp.isfinite(est), axis=-1)
+    est = jnp.where(valid[:, None], est, jnp.nan)
+    return fit, Corrected(est, fit.flat, b, p, valid, fit.spec.flat_names, None)
 
 
 class GlobalBias(NamedTuple):

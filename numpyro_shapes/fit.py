@@ -31,6 +31,7 @@ Every galaxy gets a :class:`FitStatus`; a failing galaxy never stops the batch.
 from __future__ import annotations
 
 import enum
+import inspect
 import math
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
@@ -515,7 +516,7 @@ def gaussian_observation(model: Callable, params: dict, obs_site: str = "image",
 _F_SLACK = 1e-13
 
 
-def _fit_one_fast(image, noise_sigma, *, model, kwargs, key, iterations, tol, boundary, exact_steps=1, coarse=()):
+def _fit_one_fast(image, noise_sigma, *, model, kwargs, key, iterations, tol, boundary, exact_steps=1, coarse=(), at_mode=None):
     r"""One galaxy: Levenberg–Marquardt (Gauss–Newton), then exact Newton steps.
 
     Objective $f(x) = \tfrac12\sum_p w_p\,[d_p - \mu_p(T(x))]^2 - \log p(T(x))$ with
@@ -534,6 +535,11 @@ def _fit_one_fast(image, noise_sigma, *, model, kwargs, key, iterations, tol, bo
     approximation, $f$ is re-evaluated with the model as given before the exact steps, and the
     exact steps and the diagnosis use the model as given, so the mode they converge to, its
     Hessian and its status are those of the model itself.
+
+    ``at_mode(theta_flat, jac, hess_mu, weight, log_prior)``, if given, is evaluated on the
+    diagnosis's own derivatives of the mean at the returned mode (model parameters,
+    $\partial\mu_p/\partial\theta_j$ and $\partial^2\mu_p/\partial\theta_j\partial\theta_k$, no
+    extra pass through the renderer) and its output is appended to the result.
     """
     sites = _latent_sites(model, kwargs, image, noise_sigma, key)
     names = tuple(sorted(sites))
@@ -561,8 +567,9 @@ def _fit_one_fast(image, noise_sigma, *, model, kwargs, key, iterations, tol, bo
         tr = handlers.trace(handlers.seed(handlers.substitute(model, data=theta), key)).get_trace(**model_kw)
         return sum(jnp.sum(tr[k]["fn"].log_prob(tr[k]["value"])) for k in names)
 
-    def terms(mean_fn, lp_fn, z, exact: bool):
-        """f, ∇f and curvature at z for mean μ(z) and log prior lp(z) (any parametrisation)."""
+    def terms(mean_fn, lp_fn, z, exact: bool, derivs: bool = False):
+        """f, ∇f and curvature at z for mean μ(z) and log prior lp(z) (any parametrisation);
+        with ``derivs``, also (∂μ, ∂²μ)."""
         def mu_aux(t):
             m = mean_fn(t)
             return m, m
@@ -581,7 +588,8 @@ def _fit_one_fast(image, noise_sigma, *, model, kwargs, key, iterations, tol, bo
         h = jac.T @ (weight[:, None] * jac) - jax.hessian(lp_fn)(z)
         if exact:
             h = h - jnp.einsum("p,pjk->jk", weight * r, hmu)
-        return jnp.where(jnp.isfinite(f), f, jnp.inf), g, 0.5 * (h + h.T)
+        out = (jnp.where(jnp.isfinite(f), f, jnp.inf), g, 0.5 * (h + h.T))
+        return out + ((jac, hmu),) if derivs else out
 
     mean_x = lambda xf: observe(constrain(xf))[0]  # noqa: E731
     mean_gn = (lambda xf: observe(constrain(xf), coarse_kw)[0]) if coarse else mean_x  # noqa: E731
@@ -631,11 +639,14 @@ def _fit_one_fast(image, noise_sigma, *, model, kwargs, key, iterations, tol, bo
     f_t = 0.5 * jnp.sum(weight * (d - mean_t(t_try)) ** 2) - lp_t(t_try)
     use_try = jnp.isfinite(f_t) & (f_t <= f_acc + _F_SLACK * jnp.maximum(1.0, jnp.abs(f_acc)))
     theta_flat = jnp.where(use_try, t_try, t_acc)
-    f, g, h = terms(mean_t, lp_t, theta_flat, True)
+    f, g, h, (jac, hmu) = terms(mean_t, lp_t, theta_flat, True, derivs=True)
     theta = unravel_t(theta_flat)
     status, gn, dec = _status(theta, names, -f, -g, h, tol, boundary)
     lp = log_density(model, (), model_kw, theta)[0]
-    return theta, theta_flat, lp, gn, dec, h, jnp.int32(iterations), best.astype(jnp.int32), status
+    out = (theta, theta_flat, lp, gn, dec, h, jnp.int32(iterations), best.astype(jnp.int32), status)
+    if at_mode is not None:
+        out = out + (at_mode(theta_flat, jac, hmu, weight, lp_t),)
+    return out
 
 
 def _status(theta, names, lp, g, h, tol, boundary):
@@ -805,6 +816,28 @@ def fit_map(
         ShapesPrecisionError: x64 is off.
         ShapesValueError / ShapesShapeError: bad images or ``noise_sigma``.
     """
+    args = dict(locals())
+    return _fit_map(None, args.pop("model"), args.pop("images"), args.pop("noise_sigma"), args.pop("model_kwargs"), **args)[0]
+
+
+def _fit_with(at_mode, model, images, *, noise_sigma, **kwargs):
+    """:func:`_fit_map` with :func:`fit_map`'s arguments and defaults (``kwargs``: its options and the model's)."""
+    bound = inspect.signature(fit_map).bind(model, images, noise_sigma=noise_sigma, **kwargs)
+    bound.apply_defaults()
+    a = dict(bound.arguments)
+    return _fit_map(at_mode, a.pop("model"), a.pop("images"), a.pop("noise_sigma"), a.pop("model_kwargs"), **a)
+
+
+def _fit_map(at_mode, model, images, noise_sigma, model_kwargs, *, radii, n_angles, n_starts, maxiter, gtol, newton_steps,
+             tol, boundary, edge_radii, batch_size, key, nan_policy, method, iterations, exact_steps, fallback, coarse_kwargs):
+    """:func:`fit_map`, plus ``at_mode`` (``method="fast"`` only; see :func:`_fit_one_fast`).
+
+    Returns:
+        tuple: ``(MapFit, extra, fast_rows)``: ``extra`` is ``at_mode``'s output per galaxy
+        (``None`` without it) and ``fast_rows`` the ``(n,)`` mask of rows whose result (and
+        ``extra``) is the fast path's; the others were refitted by the robust fallback and
+        their ``extra`` is not theirs.
+    """
     require_x64("fit_map")
     if method not in ("robust", "fast"):
         raise ShapesValueError(f"method must be 'robust' or 'fast', got {method!r}")
@@ -859,17 +892,25 @@ def fit_map(
             raise ShapesValueError("coarse_kwargs needs exact_steps >= 1 (the exact steps make the mode the model's own)")
         fast = dict(key=key, iterations=int(iterations), tol=float(tol), boundary=float(boundary), exact_steps=int(exact_steps),
                     coarse=coarse)
+        if at_mode is not None:
+            fast["at_mode"] = at_mode
         out = _run_chunks(_runner(model, model_kwargs, fast, per_gal, "fast"), images, sig, per_gal, int(batch_size))
+        out, extra = (out[:9], out[9]) if at_mode is not None else (out, None)
+        fast_rows = np.ones(n, bool)
         redo = np.flatnonzero(np.asarray(out[-1]) != FitStatus.CONVERGED)
         if fallback and redo.size:
             sub = sig[redo] if per_gal else sig
             again = _run_chunks(_runner(model, model_kwargs, settings, per_gal), images[redo], sub, per_gal, int(batch_size))
             out = jax.tree_util.tree_map(lambda a, b: a.at[redo].set(b), out, again)
+            fast_rows[redo] = False
     else:
+        if at_mode is not None:
+            raise ShapesValueError("at_mode needs method='fast'")
         out = _run_chunks(_runner(model, model_kwargs, settings, per_gal), images, sig, per_gal, int(batch_size))
+        extra, fast_rows = None, np.zeros(n, bool)
     theta, flat, lp, gn, dec, h, nit, best, status = out
     noise_out = sig if per_gal else jnp.broadcast_to(sig, (n,) + sig.shape)
-    return MapFit(theta, flat, lp, gn, dec, h, nit, best, status, noise_out, spec)
+    return MapFit(theta, flat, lp, gn, dec, h, nit, best, status, noise_out, spec), extra, fast_rows
 
 
 #: Smallest compiled chunk: fewer stamps are padded up to it, so small calls (a handful of

@@ -29,6 +29,10 @@ which is the bivariate normal probability of the pixel rectangle written as a ma
 conditional. The quadrature axis is the one with the larger marginal variance, so the
 remaining integrand is as smooth as the profile allows. Everything is pure ``jnp``:
 ``jit``/``vmap``-able and differentiable to any order (the bias engine takes four derivatives).
+The sum over nodes of $\Phi$ at every edge carries its own derivative rule (``_cdf_sums``):
+derivatives of $\Phi(u)$ are polynomials in $u$ times $\varphi(u)$, so every order of
+derivative reuses one evaluation of $\Phi$ and $\varphi$ per node and edge (a fit's exact
+Hessian costs 2× a render instead of 4×; ``docs/api/render.md``).
 """
 
 from __future__ import annotations
@@ -39,7 +43,7 @@ from typing import NamedTuple, Sequence
 import jax
 import jax.numpy as jnp
 import numpy as np
-from jax.scipy.special import erf
+from jax.scipy.special import erfc
 
 from .errors import (
     ShapesShapeError,
@@ -73,6 +77,7 @@ DEFAULT_QUAD_ORDER = 16
 MAX_QUAD_ORDER = 64
 
 _SQRT2 = math.sqrt(2.0)
+_INV_SQRT_2PI = 1.0 / math.sqrt(2.0 * math.pi)
 
 
 def covariance(e: jax.Array, size: jax.Array, psf_sigma: jax.Array | None = None) -> jax.Array:
@@ -182,26 +187,87 @@ def quad_order_for(
     return int(min(MAX_QUAD_ORDER, math.ceil(1.5 / w) + 6))
 
 
-def _phi_diff(edges: jax.Array, m: jax.Array, s: jax.Array) -> jax.Array:
-    """Φ((a_{i+1}-m)/s) - Φ((a_i-m)/s) for every conditional mean m (last axis: pixels)."""
-    z = (edges - m[..., None]) / (s * _SQRT2)
-    cdf = 0.5 * erf(z)
-    return cdf[..., 1:] - cdf[..., :-1]
+def _shift_coefficients(c_f: jax.Array, c_p: jax.Array, alpha: jax.Array, beta: jax.Array) -> jax.Array:
+    r"""Coefficients of the derivative of :func:`_cdf_sums` when $u$ moves by $du = \alpha + \beta u$.
+
+    $d\Phi(u) = (\alpha + \beta u)\,\varphi(u)$ and
+    $d[u^n\varphi(u)] = (n u^{n-1} - u^{n+1})(\alpha + \beta u)\,\varphi(u)$, so a sum
+    $c_F\Phi + \sum_{n<N} c_n u^n\varphi$ has derivative $\sum_{n<N+2} c'_n u^n\varphi$ with
+
+    $$c'_0 \mathrel{+}= \alpha c_F,\quad c'_1 \mathrel{+}= \beta c_F,\qquad
+    c'_{n-1} \mathrel{+}= n\alpha c_n,\quad c'_n \mathrel{+}= n\beta c_n,\quad
+    c'_{n+1} \mathrel{-}= \alpha c_n,\quad c'_{n+2} \mathrel{-}= \beta c_n .$$
+    """
+    deg = c_p.shape[0]
+    out = [jnp.zeros_like(c_f) for _ in range(deg + 2)]
+    out[0] = out[0] + alpha * c_f
+    out[1] = out[1] + beta * c_f
+    for n in range(deg):
+        cn = c_p[n]
+        if n >= 1:
+            out[n - 1] = out[n - 1] + (n * alpha) * cn
+            out[n] = out[n] + (n * beta) * cn
+        out[n + 1] = out[n + 1] - alpha * cn
+        out[n + 2] = out[n + 2] - beta * cn
+    return jnp.stack(out)
 
 
-def _render_square(cov: jax.Array, center: jax.Array, n: int, order: int) -> jax.Array:
+def _cdf_sums_plain(c_f: jax.Array, c_p: jax.Array, m: jax.Array, s: jax.Array, edges: jax.Array) -> jax.Array:
+    r"""$C_{ji} = \sum_k \big[c_{F,jk}\,\Phi(u_{jki}) + \sum_n c_{n,jk}\,u_{jki}^n\,\varphi(u_{jki})\big]$, $u_{jki} = (a_i - m_{jk})/s$.
+
+    The one expensive piece of the renderer: ``(n, order, n + 1)`` values of $\Phi$ (and, for
+    derivatives, $\varphi$) contracted over the quadrature nodes $k$. Its derivative in
+    $m$ and $s$ is the same kind of sum ($du = \alpha + \beta u$ with $\alpha = -dm/s$,
+    $\beta = -ds/s$; :func:`_shift_coefficients`), so the JVP rule calls it again with new
+    coefficients: every order of derivative reuses the same $\Phi$, $\varphi$ and powers of $u$
+    (one ``erfc`` and one ``exp`` per node and edge) instead of differentiating ``erf`` through
+    every tangent. The coefficients' own dependence on the parameters (the marginal density
+    and the Gauss–Legendre weights, ``(n, order)`` numbers) is left to JAX.
+
+    Args:
+        c_f: ``(n, order)`` coefficients of $\Phi$.
+        c_p: ``(N, n, order)`` coefficients of $u^n\varphi$, $n < N$ (``N = 0``: none).
+        m: ``(n, order)`` conditional means at the nodes.
+        s: conditional standard deviation (scalar).
+        edges: ``(n + 1,)`` pixel edges $a_i$ along the analytic axis.
+
+    Returns:
+        ``(n, n + 1)``.
+    """
+    u = (edges - m[..., None]) / s
+    out = jnp.einsum("jk,jki->ji", c_f, 0.5 * erfc(-u / _SQRT2))
+    deg = c_p.shape[0]
+    if deg:
+        phi = jnp.exp(-0.5 * u * u) * _INV_SQRT_2PI
+        poly = c_p[deg - 1][..., None]
+        for k in range(deg - 2, -1, -1):  # Horner: sum_n c_n u^n
+            poly = poly * u + c_p[k][..., None]
+        out = out + jnp.sum(poly * phi, axis=1)
+    return out
+
+
+_cdf_sums = jax.custom_jvp(_cdf_sums_plain)
+
+
+@_cdf_sums.defjvp
+def _cdf_sums_jvp(primals, tangents):
+    c_f, c_p, m, s, edges = primals
+    dc_f, dc_p, dm, ds, _ = tangents
+    moved = _shift_coefficients(c_f, c_p, -dm / s, -ds / s).at[: c_p.shape[0]].add(dc_p)
+    return _cdf_sums(c_f, c_p, m, s, edges), _cdf_sums(dc_f, moved, m, s, edges)
+
+
+def _render_square(cov: jax.Array, center: jax.Array, n: int, order: int, custom_derivatives: bool = True) -> jax.Array:
     """Unit-flux pixel integrals on an ``n x n`` grid of unit pixels, ``[y, x]``."""
     cxx, cyy, cxy = cov[0, 0], cov[1, 1], cov[0, 1]
     # Quadrature along the wider axis; the other is done exactly with erf.
     swap = cxx > cyy  # True: quadrature along x
     cqq = jnp.where(swap, cxx, cyy)
-    caa = jnp.where(swap, cyy, cxx)
     cq = jnp.where(swap, center[0], center[1])
     ca = jnp.where(swap, center[1], center[0])
     det = cxx * cyy - cxy**2
     s = jnp.sqrt(det / cqq)
     slope = cxy / cqq
-    del caa
 
     t, w = np.polynomial.legendre.leggauss(order)
     t = jnp.asarray(0.5 * (t + 1.0), dtype=cov.dtype)
@@ -210,8 +276,10 @@ def _render_square(cov: jax.Array, center: jax.Array, n: int, order: int) -> jax
     q = jnp.arange(n, dtype=cov.dtype)[:, None] + t[None, :]  # (n, order)
     dens = jnp.exp(-0.5 * (q - cq) ** 2 / cqq) / jnp.sqrt(2.0 * jnp.pi * cqq)
     m = ca + slope * (q - cq)
-    strips = _phi_diff(edges, m, s)  # (n, order, n): [q-pixel, node, a-pixel]
-    p_qa = jnp.einsum("jk,k,jki->ji", dens, w, strips)
+    # sum over nodes of w dens Phi((a_i - m)/s) at every edge a_i; pixels are edge differences
+    cdf_sums = _cdf_sums if custom_derivatives else _cdf_sums_plain
+    cum = cdf_sums(dens * w, jnp.zeros((0,) + q.shape, cov.dtype), m, s, edges)  # (n, n + 1)
+    p_qa = cum[:, 1:] - cum[:, :-1]
     return jnp.where(swap, p_qa.T, p_qa)
 
 
@@ -225,6 +293,7 @@ def gaussian_image(
     psf_sigma: jax.Array | None = None,
     pixel_scale: float = 1.0,
     quad_order: int | None = None,
+    custom_derivatives: bool = True,
 ) -> jax.Array:
     r"""Pixel-integrated elliptical Gaussian image ``image[y, x]``.
 
@@ -246,6 +315,11 @@ def gaussian_image(
         quad_order: Gauss–Legendre nodes per pixel (static). Default: chosen from the
             profile's width by :func:`quad_order_for` when the arguments are concrete, else
             :data:`DEFAULT_QUAD_ORDER`.
+        custom_derivatives: differentiate with the renderer's own rule (default: every
+            derivative order reuses the same erf/exp values; a second derivative costs about
+            2 renders instead of 4). ``False``: JAX's autodiff of the same formula (equal to
+            rounding), for ``jax.experimental.jet``, which does not handle ``custom_jvp``
+            functions.
 
     Returns:
         ``(ny, nx)`` array of pixel fluxes.
@@ -285,7 +359,7 @@ def gaussian_image(
     else:
         c_pix = jnp.asarray(center, dtype=dtype) / pixel_scale
     n = max(ny, nx)
-    img = _render_square(cov, c_pix, n, quad_order)[:ny, :nx]
+    img = _render_square(cov, c_pix, n, quad_order, bool(custom_derivatives))[:ny, :nx]
     # Under jit nothing above raises: an invalid galaxy must still give NaN pixels (size <= 0
     # or psf_sigma <= 0 would otherwise render as |size|, |psf_sigma|, and |e| = 1 as a finite
     # degenerate line).

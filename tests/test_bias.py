@@ -280,3 +280,45 @@ def test_correct_flags_failed_fits(key):
     t2 = multivariate_second_order(galaxy_model, {"e": fit.flat[2]}, noise_sigma=st.noise_sigma, flux=FLUX, prior=EllipticityPrior(0.3))
     np.testing.assert_allclose(cor2.estimate[2], fit.flat[2] - t2.correction, rtol=1e-12)
     np.testing.assert_allclose(cor2.noise[2], t2.first_order, rtol=1e-12)
+
+
+def test_fit_and_correct_is_fit_map_then_correct(key):
+    """One pass gives the two calls' fits and first-order corrections: fast rows (terms from the
+    fit's own derivatives), rows refitted by the robust fallback, a flagged NaN stamp, and
+    ``method="robust"`` (which is the two calls)."""
+    from numpyro_shapes import sims
+    from numpyro_shapes.bias import _first_order_at_mode, fit_and_correct
+    from numpyro_shapes.fit import _fit_with, fit_map
+
+    st = sims.noisy_stamps(key, sims.population(jax.random.PRNGKey(7), 24), snr=15.0)
+    img = np.array(st.image)
+    img[5, 2, 2] = np.nan
+    # too few steps for every galaxy: some rows go to the robust fallback
+    kw = dict(noise_sigma=st.noise_sigma, flux=FLUX, prior=EllipticityPrior(0.3), method="fast", iterations=4,
+              exact_steps=2, nan_policy="flag", batch_size=32)
+    fit1, cor1 = fit_and_correct(galaxy_model, img, **kw)
+    fit0 = fit_map(galaxy_model, img, **kw)
+    cor0 = correct(fit0)
+    np.testing.assert_allclose(fit1.flat, fit0.flat, rtol=0, atol=1e-13)
+    assert list(np.asarray(fit1.status)) == list(np.asarray(fit0.status))
+    assert list(np.asarray(cor1.valid)) == list(np.asarray(cor0.valid)) and not bool(cor1.valid[5])
+    ok = np.asarray(cor0.valid)
+    assert ok.sum() >= 20
+    for a, b in ((cor1.estimate, cor0.estimate), (cor1.noise, cor0.noise), (cor1.prior, cor0.prior)):
+        np.testing.assert_allclose(np.asarray(a)[ok], np.asarray(b)[ok], rtol=1e-10, atol=1e-14)
+    assert np.all(np.isnan(np.asarray(cor1.estimate)[~ok]))
+    assert cor1.names == cor0.names and cor1.second is None
+
+    # the fused terms are really the fit's: both kinds of rows occur, and the fast rows' terms
+    # (taken before the fallback overwrites anything) equal correct's at those modes
+    _, (b, p), fast_rows = _fit_with(_first_order_at_mode, galaxy_model, img, **kw)
+    assert fast_rows.sum() >= 10 and (~fast_rows).sum() >= 2
+    rows = fast_rows & ok
+    np.testing.assert_allclose(np.asarray(b)[rows], np.asarray(cor0.noise)[rows], rtol=1e-10, atol=1e-14)
+    np.testing.assert_allclose(np.asarray(p)[rows], np.asarray(cor0.prior)[rows], rtol=1e-10, atol=1e-14)
+
+    kw_r = dict(kw, method="robust")  # the fallback's settings: its compiled fit is reused
+    for k in ("iterations", "exact_steps"):
+        kw_r.pop(k)
+    fit_r, cor_r = fit_and_correct(galaxy_model, img, **kw_r)
+    np.testing.assert_allclose(cor_r.estimate, correct(fit_r).estimate, rtol=0, atol=0)

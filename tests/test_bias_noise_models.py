@@ -10,7 +10,6 @@ import numpy as np
 import numpyro
 import numpyro.distributions as dist
 import pytest
-from jax.experimental import jet
 
 from numpyro_shapes import galaxy_model, sims
 from numpyro_shapes.bias import first_order_gaussian, noise_bias, second_order_bias
@@ -103,8 +102,7 @@ def _newton(loglik_derivs, data, n_steps=8):
 
 
 def _derivs(f, b):
-    m, (m1, m2) = jet.jet(f, (b,), ((1.0, 0.0),))
-    return m, m1, m2
+    return f(b), jax.jacfwd(f)(b), jax.jacfwd(jax.jacfwd(f))(b)
 
 
 def test_mc_correlated_noise_first_and_second_order_within_two_sigma(key):

@@ -17,7 +17,6 @@ import numpy as np
 import numpyro
 import numpyro.distributions as dist
 import pytest
-from jax.experimental import jet
 
 from numpyro_shapes import EllipticityPrior1D, galaxy_model, sims
 from numpyro_shapes.bias import (
@@ -339,7 +338,7 @@ def _newton_mle(model, images, beta0, n_steps=6, **kw):
 
     def one(d):
         def step(b, _):
-            m, (m1, m2) = jet.jet(mean, (b,), ((1.0, 0.0),))  # mu, mu', mu''
+            m, m1, m2 = mean(b), jax.jacfwd(mean)(b), jax.jacfwd(jax.jacfwd(mean))(b)  # mu, mu', mu''
             r = d - m
             return b - jnp.sum(r * m1) / jnp.sum(r * m2 - m1**2), None
 

@@ -52,6 +52,11 @@ def test_bias_correction_runs():
     c2d, mv = out["corrected_order2_2d"], out["multivariate_at_truth"]
     assert c2d.estimate.shape == (3, 2) and np.all(np.asarray(c2d.valid))
     np.testing.assert_allclose(mv.first_total, t.total, rtol=1e-10, atol=1e-15)
+    # one pass (fast fit + its own first-order terms): the same modes and corrections as the robust fit + correct
+    ff, fc = out["fast_fit"], out["fast_corrected"]
+    assert np.all(np.asarray(fc.valid))
+    np.testing.assert_allclose(ff.flat, out["fit"].flat, rtol=0, atol=1e-8)
+    np.testing.assert_allclose(fc.estimate, cor.estimate, rtol=0, atol=1e-8)
 
 
 @pytest.mark.xdist_group("tiny_reproduction")  # one worker builds the session fixture

@@ -582,9 +582,13 @@ def test_fourth_derivatives_vs_finite_differences(psf):
         d4v = lambda v: np.einsum("ijkl,i,j,k,l", d4, v, v, v, v)  # noqa: E731
         scale = np.abs(d4).max()
     else:
-        # Directional 4th derivatives d^4/dt^4 f(θ + t v), here by Taylor mode (jet): the
-        # nested-jacfwd path is the one above; compiling it twice would double the cost.
-        d4_dir = jax.jit(lambda v: jet(lambda t: f(_TH0 + t * v), (0.0,), ((1.0, 0.0, 0.0, 0.0),))[1][3])
+        # Directional 4th derivatives d^4/dt^4 f(θ + t v) (nested jacfwd of a scalar function:
+        # one tangent per level, cheaper to compile than the full tensor above).
+        def d4_one(v):
+            g = lambda t: f(_TH0 + t * v)  # noqa: E731
+            return jax.jacfwd(jax.jacfwd(jax.jacfwd(jax.jacfwd(g))))(0.0)
+
+        d4_dir = jax.jit(d4_one)
         d4v = lambda v: float(d4_dir(jnp.asarray(v)))  # noqa: E731
         scale = max(abs(d4v(v)) for v in np.eye(3))
     # 9-point central stencil, O(h^6) truncation. With h = 0.02 the measured error is ~2e-8 of
@@ -622,6 +626,58 @@ def test_first_second_derivatives_vs_finite_differences(psf):
         fd2 = (w2 @ vals) / hstep**2
         assert abs(fd1 - g @ v) <= 1e-8 * np.abs(g).max()
         assert abs(fd2 - v @ hess @ v) <= 1e-8 * np.abs(hess).max()
+
+
+def _reference_square(cov, center, n, order):
+    """The renderer's formula written plainly (``erf`` differences, no custom derivative rule):
+    its derivatives are JAX's own autodiff of the same expression."""
+    cxx, cyy, cxy = cov[0, 0], cov[1, 1], cov[0, 1]
+    swap = cxx > cyy
+    cqq = jnp.where(swap, cxx, cyy)
+    cq, ca = jnp.where(swap, center[0], center[1]), jnp.where(swap, center[1], center[0])
+    s = jnp.sqrt((cxx * cyy - cxy**2) / cqq)
+    t, w = np.polynomial.legendre.leggauss(order)
+    t, w = 0.5 * (t + 1.0), 0.5 * w
+    q = jnp.arange(n)[:, None] + t[None, :]
+    dens = jnp.exp(-0.5 * (q - cq) ** 2 / cqq) / jnp.sqrt(2.0 * jnp.pi * cqq)
+    m = ca + cxy / cqq * (q - cq)
+    cdf = 0.5 * jax.scipy.special.erf((jnp.arange(n + 1) - m[..., None]) / (s * math.sqrt(2.0)))
+    p = jnp.einsum("jk,k,jki->ji", dens, w, cdf[..., 1:] - cdf[..., :-1])
+    return jnp.where(swap, p.T, p)
+
+
+@pytest.mark.parametrize("e", [(0.3, -0.2), (-0.55, 0.7)])  # quadrature along x / along y
+def test_derivative_rule_equals_autodiff_of_the_formula(e):
+    """The renderer's own JVP rule (``_cdf_sums``) gives JAX's autodiff of the plain formula:
+    values, full first and second derivatives in (e, size, centroid) forward and reverse,
+    directional third and fourth derivatives, and under vmap."""
+    from numpyro_shapes import render
+
+    def image(fn, th):
+        cov = covariance(th[:2], th[2], 0.6)
+        return 1.7 * fn(cov, th[3:5], 10, 12)
+
+    th = jnp.array([*e, 1.3, 5.2, 4.7])
+    new, ref = functools.partial(image, render._render_square), functools.partial(image, _reference_square)
+
+    def close(a, b, what):
+        a, b = np.asarray(a), np.asarray(b)
+        np.testing.assert_allclose(a, b, rtol=0, atol=1e-13 * np.abs(b).max(), err_msg=what)
+
+    for name, d in (("value", lambda f: f), ("jacfwd", jax.jacfwd), ("jacfwd^2", lambda f: jax.jacfwd(jax.jacfwd(f))),
+                    ("jacrev", jax.jacrev), ("hessian", jax.hessian)):
+        close(jax.jit(d(new))(th), jax.jit(d(ref))(th), name)
+    for v in np.random.default_rng(4).normal(size=(2, 5)):
+        def nth(f, k, v=jnp.asarray(v / np.linalg.norm(v))):
+            g = lambda t: f(th + t * v)  # noqa: E731
+            for _ in range(k):
+                g = jax.jacfwd(g)
+            return g(0.0)
+
+        for k in (3, 4):
+            close(jax.jit(lambda: nth(new, k))(), jax.jit(lambda: nth(ref, k))(), f"order {k}")
+    batch = th + jnp.asarray(np.random.default_rng(5).uniform(-0.05, 0.05, (6, 5)))
+    close(jax.vmap(jax.jacfwd(jax.jacfwd(new)))(batch), jax.vmap(jax.jacfwd(jax.jacfwd(ref)))(batch), "vmap")
 
 
 # --------------------------------------------------------------------------------------

@@ -43,10 +43,14 @@ once per estimator at $\sigma_n = 1$ and scaled: $m^\text{pred}(\nu) = \sigma_n(
 **Compilations.** Every stamp is rescaled to one reference flux with its noise
 ($\hat I \to k\hat I$, $\sigma_n \to k\sigma_n$, $k = S_0/S_T$), which leaves the likelihood,
 the MLE/MAP and the bias unchanged; chunks have one fixed size at every S/N and the noise
-is a traced per-galaxy argument, so each estimator compiles one fast fit, one bias
-evaluation (a cached ``jit(vmap(noise_bias))``, shared by the per-galaxy correction and the
-prediction, whose $g$-derivative is a central difference) and, outside ``tiny``, one robust
-fit for the fallback.
+is a traced per-galaxy argument, so each estimator compiles one fast fit that also returns
+the first-order terms at its modes (:func:`~numpyro_shapes.bias.fit_and_correct`: they come
+from the derivatives of the fit's own final diagnosis, no second pass through the renderer),
+one bias evaluation (a cached ``jit(vmap(noise_bias))``, for the prediction, whose
+$g$-derivative is a central difference, and for the robust refits) and, outside ``tiny``, one
+robust fit for the fallback. ``seconds_fit`` therefore includes the per-galaxy terms of the
+fast fits; ``seconds_correct`` is the subtraction, and ``seconds_fallback`` the robust refits
+with their terms.
 """
 
 from __future__ import annotations
@@ -103,6 +107,11 @@ PREDICTION_STEP = 1e-4
 #: Modes that refit fast-path failures with ``method="robust"`` (one extra compile per
 #: estimator, 15-35 s on 2 shared cores, for a few stamps at ν ≲ 15; ``tiny``/``quick`` flag them instead).
 ROBUST_FALLBACK_MODES = ("full",)
+#: Extra options of the fast fits (``fit_map(method="fast", ...)``). Empty: coarse
+#: Gauss–Newton steps (``coarse_kwargs={"quad_order": 4}``) sent 1–36 of 6400–25600 stamps per
+#: S/N point to the robust fallback at ν = 20–40 (0 without), more at higher S/N, and cost more
+#: than they saved (docs/api/fit.md).
+FAST_OPTIONS: dict = {}
 #: Stamps per robust-fallback chunk (padded).
 ROBUST_CHUNK = 32
 #: Reference flux every stamp is rescaled to (the S/N reference galaxy's).
@@ -331,7 +340,12 @@ def change_in_abs_bias(m_raw: float, err_raw: float, d: float, err_d: float) -> 
 
 
 class _Estimator:
-    """One estimator's fits over the S/N points: fast path in fixed chunks, robust fallback, correction."""
+    """One estimator's fits over the S/N points: fast path in fixed chunks, robust fallback, correction.
+
+    The fast fits and their first-order terms come from one pass
+    (:func:`~numpyro_shapes.bias.fit_and_correct`); only the robust refits of fast-path
+    failures get their terms from the separate evaluator :func:`bias_evaluator`.
+    """
 
     def __init__(self, label: str, prior_sigma: float | None, chunk: int, robust: bool):
         self.label, self.prior_sigma, self.chunk, self.robust = label, prior_sigma, chunk, robust
@@ -340,16 +354,15 @@ class _Estimator:
         self.reset()
 
     def reset(self) -> None:
-        self.raw, self.status, self.failed_img, self.failed_sig, self.failed_idx = [], [], [], [], []
+        self.raw, self.status, self.bias, self.failed_img, self.failed_sig, self.failed_idx = [], [], [], [], [], []
         self.n_done = 0
         self.t_fit = self.t_fallback = 0.0
 
-    def _fit(self, images, sig, method: str, batch: int):
+    def _kw(self, sig, method: str, batch: int) -> dict:
         kw = dict(noise_sigma=sig, flux=FLUX0, prior=self.prior, free="e", batch_size=batch, method=method)
         if method == "fast":
-            kw["fallback"] = False
-        fit = fit_map(galaxy_model, images, **kw)
-        return np.asarray(fit.ellipticity()), np.asarray(fit.status)
+            kw.update(FAST_OPTIONS, fallback=False)
+        return kw
 
     @staticmethod
     def _pad(images, sig, size: int):
@@ -361,11 +374,13 @@ class _Estimator:
                 jnp.concatenate([sig, jnp.broadcast_to(sig[-1:], (k - n,))]))
 
     def process(self, images: jax.Array, sig: jax.Array) -> None:
-        """Fast fits of one block of stamps (padded to whole chunks); failures kept for the fallback."""
+        """Fast fits and their first-order terms for one block of stamps (padded to whole chunks); failures kept for the fallback."""
         t0 = time.perf_counter()
         n = images.shape[0]
-        e, st = self._fit(*self._pad(images, sig, self.chunk), "fast", self.chunk)
-        e, st = e[:n], st[:n]
+        img_p, sig_p = self._pad(images, sig, self.chunk)
+        fit, cor = bias.fit_and_correct(galaxy_model, img_p, **self._kw(sig_p, "fast", self.chunk))
+        e, st = np.asarray(fit.ellipticity())[:n], np.asarray(fit.status)[:n]
+        b = np.asarray(cor.noise + cor.prior)[:n]
         bad = np.flatnonzero(st != FitStatus.CONVERGED)
         if bad.size:
             self.failed_img.append(np.asarray(images)[bad])
@@ -373,28 +388,32 @@ class _Estimator:
             self.failed_idx.append(bad + self.n_done)
         self.raw.append(e)
         self.status.append(st)
+        self.bias.append(b)
         self.n_done += n
         self.t_fit += time.perf_counter() - t0
 
     def finish(self) -> dict:
-        """Robust refit of the fast-path failures (if enabled); the catalogue at this S/N."""
-        raw, status = np.concatenate(self.raw), np.concatenate(self.status)
+        """Robust refit of the fast-path failures (if enabled) and their terms; the catalogue at this S/N."""
+        raw, status, b = np.concatenate(self.raw), np.concatenate(self.status), np.concatenate(self.bias)
         n_fast_failed = int(np.sum(status != FitStatus.CONVERGED))
         t0 = time.perf_counter()
         if self.robust and self.failed_idx:
             idx = np.concatenate(self.failed_idx)
             img, sig = jnp.asarray(np.concatenate(self.failed_img)), jnp.asarray(np.concatenate(self.failed_sig))
-            e, st = self._fit(*self._pad(img, sig, ROBUST_CHUNK), "robust", ROBUST_CHUNK)
-            raw[idx], status[idx] = e[: idx.size], st[: idx.size]
+            img_p, sig_p = self._pad(img, sig, ROBUST_CHUNK)
+            fit = fit_map(galaxy_model, img_p, **self._kw(sig_p, "robust", ROBUST_CHUNK))
+            e, st = np.asarray(fit.ellipticity())[: idx.size], np.asarray(fit.status)[: idx.size]
+            raw[idx], status[idx] = e, st
+            ok = st == FitStatus.CONVERGED
+            b[idx] = _chunked(self.bias_fn, jnp.asarray(np.where(ok[:, None], e, 0.0)), sig, self.chunk)
         self.t_fallback = time.perf_counter() - t0
-        return {"raw": raw, "status": status, "n_fast_failed": n_fast_failed}
+        return {"raw": raw, "status": status, "bias": b, "n_fast_failed": n_fast_failed}
 
-    def correct(self, raw: np.ndarray, sig: np.ndarray, status: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    @staticmethod
+    def correct(raw: np.ndarray, bias_terms: np.ndarray, status: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         r"""Per-galaxy first-order correction $\hat e - b^{(1)}(\hat e) - b^{(1)}_p(\hat e)$ and validity."""
         ok = status == FitStatus.CONVERGED
-        e_in = np.where(ok[:, None], raw, 0.0)  # failed fits: evaluated at e = 0, then discarded
-        b = _chunked(self.bias_fn, jnp.asarray(e_in), jnp.asarray(sig), self.chunk)
-        pg = e_in - b
+        pg = raw - bias_terms
         valid = ok & np.all(np.isfinite(pg), axis=-1)
         return np.where(valid[:, None], pg, np.nan), valid
 
@@ -436,7 +455,7 @@ def compute(cfg: Config) -> dict[str, np.ndarray]:
     for i, est in enumerate(ests):
         t0 = time.perf_counter()
         est.process(warm_img, warm_sig)
-        est.correct(np.concatenate(est.raw), np.asarray(warm_sig), np.concatenate(est.status))
+        _chunked(est.bias_fn, jnp.asarray(np.concatenate(est.raw)), warm_sig, chunk)  # the fallback rows' evaluator
         m_unit[i], c_unit[i] = predicted_bias_unit(est.prior_sigma, chunk=chunk)
         compile_s[i] = time.perf_counter() - t0
         est.reset()
@@ -485,7 +504,7 @@ def compute(cfg: Config) -> dict[str, np.ndarray]:
             fr = est.finish()
             raw, status = fr["raw"], fr["status"]
             t0 = time.perf_counter()
-            pg, valid = est.correct(raw, sig, status)
+            pg, valid = est.correct(raw, fr["bias"], status)
             secs["seconds_correct"][i, j] = time.perf_counter() - t0
             secs["seconds_fit"][i, j], secs["seconds_fallback"][i, j] = est.t_fit, est.t_fallback
             t0 = time.perf_counter()

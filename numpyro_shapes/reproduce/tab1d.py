@@ -132,8 +132,9 @@ def unit_image(x: jax.Array, component: int, setup: sims.Setup, quad_order: int)
     r"""$u(x)$: the setup's unit-flux pixel-integrated galaxy with component ``component`` = x, the other 0."""
     zero = jnp.zeros_like(x)
     e = jnp.stack([x, zero] if component == 1 else [zero, x])
+    # plain autodiff of the formula: taylor_coefficients differentiates it with jet
     return gaussian_image(e, setup.size, 1.0, shape=setup.shape, psf_sigma=setup.psf_sigma,
-                          pixel_scale=setup.pixel_scale, quad_order=quad_order)
+                          pixel_scale=setup.pixel_scale, quad_order=quad_order, custom_derivatives=False)
 
 
 def taylor_coefficients(nodes: jax.Array, component: int, setup: sims.Setup, quad_order: int, order: int) -> jax.Array:
