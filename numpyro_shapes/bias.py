@@ -921,8 +921,10 @@ def fit_and_correct(model: Callable, images: jax.Array, *, noise_sigma: jax.Arra
     get their terms from :func:`correct`'s evaluator.
 
     Args:
-        model, images, noise_sigma, kwargs: as :func:`~numpyro_shapes.fit.fit_map` (fit
-            options and the model's fixed arguments).
+        model: as :func:`~numpyro_shapes.fit.fit_map`.
+        images: as :func:`~numpyro_shapes.fit.fit_map`.
+        noise_sigma: as :func:`~numpyro_shapes.fit.fit_map`.
+        **kwargs: :func:`~numpyro_shapes.fit.fit_map`'s options and the model's fixed arguments.
 
     Returns:
         tuple: ``(MapFit, Corrected)``.

@@ -392,6 +392,12 @@ class _Estimator:
         self.n_done += n
         self.t_fit += time.perf_counter() - t0
 
+    def warm_fallback(self, images: jax.Array, sig: jax.Array) -> None:
+        """Compile the robust fallback (one chunk of :data:`ROBUST_CHUNK` stamps), so that its
+        compilation is counted with the others and not in the first S/N point's fallback time."""
+        img_p, sig_p = self._pad(images[:ROBUST_CHUNK], sig[:ROBUST_CHUNK], ROBUST_CHUNK)
+        jax.block_until_ready(fit_map(galaxy_model, img_p, **self._kw(sig_p, "robust", ROBUST_CHUNK)).flat)
+
     def finish(self) -> dict:
         """Robust refit of the fast-path failures (if enabled) and their terms; the catalogue at this S/N."""
         raw, status, b = np.concatenate(self.raw), np.concatenate(self.status), np.concatenate(self.bias)
@@ -456,6 +462,8 @@ def compute(cfg: Config) -> dict[str, np.ndarray]:
         t0 = time.perf_counter()
         est.process(warm_img, warm_sig)
         _chunked(est.bias_fn, jnp.asarray(np.concatenate(est.raw)), warm_sig, chunk)  # the fallback rows' evaluator
+        if robust:
+            est.warm_fallback(warm_img, warm_sig)
         m_unit[i], c_unit[i] = predicted_bias_unit(est.prior_sigma, chunk=chunk)
         compile_s[i] = time.perf_counter() - t0
         est.reset()
