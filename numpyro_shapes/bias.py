@@ -897,6 +897,11 @@ def correct(fit: MapFit, order: int = 1) -> Corrected:
     else:
         b, p, second = terms.first_order.reshape(fit.flat.shape), terms.prior.reshape(fit.flat.shape), terms
         est = fit.flat - terms.correction.reshape(fit.flat.shape)
+    return _corrected(fit, est, b, p, second)
+
+
+def _corrected(fit: MapFit, est: jax.Array, b: jax.Array, p: jax.Array, second=None) -> Corrected:
+    """:class:`Corrected` with the estimates of non-converged (or non-finite) fits set to NaN."""
     valid = fit.converged & jnp.all(jnp.isfinite(est), axis=-1)
     est = jnp.where(valid[:, None], est, jnp.nan)
     return Corrected(est, fit.flat, b, p, valid, fit.spec.flat_names, second)
@@ -943,10 +948,7 @@ def fit_and_correct(model: Callable, images: jax.Array, *, noise_sigma: jax.Arra
         terms = _batched_terms(fit.spec, fit.flat[redo], fit.noise_sigma[redo], 1)
         b[redo], p[redo] = np.asarray(terms.first_order), np.asarray(terms.prior)
     b, p = jnp.asarray(b), jnp.asarray(p)
-    est = fit.flat - b - p
-    valid = fit.converged & jnp.all(jnp.isfinite(est), axis=-1)
-    est = jnp.where(valid[:, None], est, jnp.nan)
-    return fit, Corrected(est, fit.flat, b, p, valid, fit.spec.flat_names, None)
+    return fit, _corrected(fit, fit.flat - b - p, b, p)
 
 
 class GlobalBias(NamedTuple):
