@@ -970,8 +970,25 @@ def _run_chunks(run, images, sig, per_gal: bool, batch_size: int):
     return map_chunks(lambda img: run(img, sig), (images,), batch_size)
 
 
+_FIXED_SCALE: dict = {}
+
+
 def _check_fixed_scale(model, kwargs, image, noise_sigma, key) -> None:
-    """``method="fast"`` needs a Gaussian observation whose sigma does not depend on the latents."""
+    """``method="fast"`` needs a Gaussian observation whose sigma does not depend on the latents.
+
+    The check differentiates the model once, eagerly (~0.2 s for ``galaxy_model``); its answer
+    is cached per model, arguments and stamp shape, so repeated calls (chunks, S/N points) pay
+    it once."""
+    ck = (id(model), _freeze(kwargs), tuple(jnp.shape(image)), tuple(jnp.shape(noise_sigma)))
+    if ck not in _FIXED_SCALE:
+        if len(_FIXED_SCALE) >= _MAX_RUNNERS:
+            _FIXED_SCALE.pop(next(iter(_FIXED_SCALE)))
+        _FIXED_SCALE[ck] = (model, _scale_is_fixed(model, kwargs, image, noise_sigma, key))  # holding the model keeps its id unique
+    if not _FIXED_SCALE[ck][1]:
+        raise ShapesValueError("method='fast' needs the observation site's sigma to be fixed (it depends on a latent site); use method='robust'")
+
+
+def _scale_is_fixed(model, kwargs, image, noise_sigma, key) -> bool:
     sites = _latent_sites(model, kwargs, image, noise_sigma, key)
     theta0 = {k: v["value"] for k, v in sites.items()}
     flat0, unravel = ravel_pytree(theta0)
@@ -979,5 +996,4 @@ def _check_fixed_scale(model, kwargs, image, noise_sigma, key) -> None:
     def scale(tf):
         return gaussian_observation(model, unravel(tf), "image", image=image, noise_sigma=noise_sigma, **kwargs)[1]
 
-    if np.any(np.asarray(jax.jacfwd(scale)(flat0)) != 0):
-        raise ShapesValueError("method='fast' needs the observation site's sigma to be fixed (it depends on a latent site); use method='robust'")
+    return not np.any(np.asarray(jax.jacfwd(scale)(flat0)) != 0)

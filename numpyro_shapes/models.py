@@ -63,6 +63,7 @@ def render_mean(
     psf_sigma: float | None = None,
     pixel_scale: float = 1.0,
     quad_order: int = DEFAULT_QUAD_ORDER,
+    render_dtype: str | None = None,
 ) -> jax.Array:
     """Model image for any batch of galaxies (broadcast over leading axes).
 
@@ -76,6 +77,7 @@ def render_mean(
         psf_sigma: Gaussian PSF width or ``None``.
         pixel_scale: pixel size.
         quad_order: Gauss–Legendre nodes per pixel (static).
+        render_dtype: ``compute_dtype`` of :func:`~numpyro_shapes.render.gaussian_image`.
 
     Returns:
         ``(..., ny, nx)`` pixel-integrated model images.
@@ -86,7 +88,7 @@ def render_mean(
     def one(e_, s_, f_, c_):
         return gaussian_image(
             e_, s_, f_, shape=(ny, nx), center=c0 + c_, psf_sigma=psf_sigma,
-            pixel_scale=pixel_scale, quad_order=quad_order,
+            pixel_scale=pixel_scale, quad_order=quad_order, compute_dtype=render_dtype,
         )
 
     return jnp.vectorize(one, signature="(2),(),(),(2)->(ny,nx)")(e, size, flux, centroid)
@@ -115,6 +117,7 @@ def galaxy_model(
     pixel_scale: float = 1.0,
     mask: jax.Array | None = None,
     quad_order: int | None = None,
+    render_dtype: str | None = None,
 ) -> None:
     r"""Elliptical-Gaussian galaxy with Gaussian pixel noise, as a NumPyro model.
 
@@ -154,6 +157,10 @@ def galaxy_model(
             $|e| \le 0.95$ at the fixed ``size`` (see
             :func:`~numpyro_shapes.render.quad_order_for`), or
             :data:`~numpyro_shapes.render.DEFAULT_QUAD_ORDER` when ``size`` is latent.
+        render_dtype: floating type the renderer computes in (default: the parameters',
+            float64). ``"float32"`` is a cheaper approximation (~1e-7 of the peak pixel) for
+            the Gauss–Newton steps of a fit only:
+            ``fit_map(..., method="fast", coarse_kwargs={"render_dtype": "float32"})``.
 
     Raises:
         ShapesValueError: bad ``free``, both/neither of ``flux``/``peak``, ``noise_sigma``
@@ -206,6 +213,7 @@ def galaxy_model(
         jnp.broadcast_to(s_t, batch),
         jnp.broadcast_to(xc, batch + (2,)),
         shape=shape, psf_sigma=psf_sigma, pixel_scale=pixel_scale, quad_order=quad_order,
+        render_dtype=render_dtype,
     )
 
     # --- observation -------------------------------------------------------------------

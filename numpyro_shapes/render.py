@@ -246,7 +246,57 @@ def _cdf_sums_plain(c_f: jax.Array, c_p: jax.Array, m: jax.Array, s: jax.Array, 
     return out
 
 
-_cdf_sums = jax.custom_jvp(_cdf_sums_plain)
+#: $\operatorname{erfc}(x) = e^{-x^2} P(t)/Q(t)$, $t = 2/(2 + x)$, $x \ge 0$: a degree-7/7 rational
+#: fit of $e^{x^2}\operatorname{erfc}(x)$ weighted by $\operatorname{erfc}(x)$ (absolute error), by
+#: iterated linear least squares in 50-digit arithmetic (``tools/erfc_rational.py``). Largest
+#: absolute error of $\operatorname{erfc}$ on $[0, 9]$ 8.9e-16 (against mpmath); beyond 9,
+#: $\operatorname{erfc} < 5\times 10^{-37}$ and the formula gives $0$ to rounding.
+_ERFC_P = (
+    -3.2048716289814944e-06, 0.2821666536520451, 0.3880688154532241, 0.8173443786559226,
+    0.8615864759158482, 0.9439210686377517, 0.5561957858006358, 0.5509009695577278,
+)
+_ERFC_Q = (
+    1.0, 0.37829046901551255, 1.6277753789501164, 0.538807938716292,
+    0.6497688012229433, 0.14732032383817406, 0.053842930086233594, 0.004375100972254497,
+)
+
+
+def _horner(coef: Sequence[float], t: jax.Array) -> jax.Array:
+    r = coef[-1]
+    for c in coef[-2::-1]:
+        r = r * t + c
+    return r
+
+
+def _pdf_and_cdf(u: jax.Array) -> tuple[jax.Array, jax.Array]:
+    r"""$\varphi(u)$ and $\Phi(u)$ from one ``exp``: $\Phi(u) = \tfrac12\operatorname{erfc}(-u/\sqrt2)$
+    with $\operatorname{erfc}(x) = e^{-x^2}P(t)/Q(t)$ (:data:`_ERFC_P`, :data:`_ERFC_Q`) and
+    $e^{-x^2} = e^{-u^2/2} = \sqrt{2\pi}\,\varphi(u)$, so $\Phi$ and $\varphi$ share the
+    exponential (``jax.scipy.special.erfc`` evaluates three rational branches and its own
+    exponential). Absolute error of $\Phi$ below 4e-16 against mpmath (3.5 ulp at
+    $\Phi = 1/2$; ``tests/test_render.py``)."""
+    g = jnp.exp(-0.5 * u * u)
+    t = 2.0 / (2.0 + jnp.abs(u) * (1.0 / _SQRT2))
+    half_erfc = (0.5 * g) * (_horner(_ERFC_P, t) / _horner(_ERFC_Q, t))
+    return g * _INV_SQRT_2PI, jnp.where(u < 0, half_erfc, 1.0 - half_erfc)
+
+
+def _cdf_sums_fast(c_f: jax.Array, c_p: jax.Array, m: jax.Array, s: jax.Array, edges: jax.Array) -> jax.Array:
+    r""":func:`_cdf_sums_plain` with $\Phi$ and $\varphi$ from :func:`_pdf_and_cdf` (one ``exp``
+    and one rational function per node and edge; equal to rounding, 4e-16 of the flux)."""
+    u = (edges - m[..., None]) / s
+    phi, cdf = _pdf_and_cdf(u)
+    out = jnp.einsum("jk,jki->ji", c_f, cdf)
+    deg = c_p.shape[0]
+    if deg:
+        poly = c_p[deg - 1][..., None]
+        for k in range(deg - 2, -1, -1):  # Horner: sum_n c_n u^n
+            poly = poly * u + c_p[k][..., None]
+        out = out + jnp.sum(poly * phi, axis=1)
+    return out
+
+
+_cdf_sums = jax.custom_jvp(_cdf_sums_fast)
 
 
 @_cdf_sums.defjvp
@@ -294,6 +344,7 @@ def gaussian_image(
     pixel_scale: float = 1.0,
     quad_order: int | None = None,
     custom_derivatives: bool = True,
+    compute_dtype: str | None = None,
 ) -> jax.Array:
     r"""Pixel-integrated elliptical Gaussian image ``image[y, x]``.
 
@@ -320,6 +371,11 @@ def gaussian_image(
             2 renders instead of 4). ``False``: JAX's autodiff of the same formula (equal to
             rounding), for ``jax.experimental.jet``, which does not handle ``custom_jvp``
             functions.
+        compute_dtype: floating type the pixel integrals are computed in (``None``: that of
+            the arguments). ``"float32"`` is about 2-3x faster on a CPU and good to ~1e-7 of
+            the peak pixel: a cheap approximation for the far-from-the-mode steps of a fit
+            (``fit_map(coarse_kwargs={"render_dtype": "float32"})``), not a model to fit.
+            The result has the arguments' type either way.
 
     Returns:
         ``(ny, nx)`` array of pixel fluxes.
@@ -352,14 +408,20 @@ def gaussian_image(
         raise ShapesValueError(f"quad_order must be >= 1, got {quad_order}")
 
     e = jnp.asarray(e)
-    dtype = jnp.result_type(e, jnp.asarray(size), float)
-    cov = covariance(e, size, psf_sigma).astype(dtype) / pixel_scale**2
+    out_dtype = jnp.result_type(e, jnp.asarray(size), float)
+    try:
+        dtype = out_dtype if compute_dtype is None else jnp.dtype(compute_dtype)
+    except TypeError:
+        dtype = None
+    if dtype is None or not jnp.issubdtype(dtype, jnp.floating):
+        raise ShapesValueError(f"compute_dtype must be a floating type (e.g. 'float32'), got {compute_dtype!r}")
+    cov = (covariance(e, size, psf_sigma) / pixel_scale**2).astype(dtype)
     if center is None:
         c_pix = jnp.array([0.5 * nx, 0.5 * ny], dtype=dtype)
     else:
-        c_pix = jnp.asarray(center, dtype=dtype) / pixel_scale
+        c_pix = (jnp.asarray(center) / pixel_scale).astype(dtype)
     n = max(ny, nx)
-    img = _render_square(cov, c_pix, n, quad_order, bool(custom_derivatives))[:ny, :nx]
+    img = _render_square(cov, c_pix, n, quad_order, bool(custom_derivatives))[:ny, :nx].astype(out_dtype)
     # Under jit nothing above raises: an invalid galaxy must still give NaN pixels (size <= 0
     # or psf_sigma <= 0 would otherwise render as |size|, |psf_sigma|, and |e| = 1 as a finite
     # degenerate line).

@@ -370,8 +370,9 @@ def _latent_scale(image=None, noise_sigma=1.0):
 
 def test_fast_path_rejects_what_it_cannot_fit(key):
     st = sims.noisy_stamps(key, jnp.tile(E_REF, (3, 1)), snr=20.0)
-    with pytest.raises(ShapesValueError, match="sigma to be fixed"):
-        fit_map(_latent_scale, st.image, noise_sigma=1.0, method="fast")
+    for _ in range(2):  # the check's answer is cached: the second call must refuse too
+        with pytest.raises(ShapesValueError, match="sigma to be fixed"):
+            fit_map(_latent_scale, st.image, noise_sigma=1.0, method="fast")
     with pytest.raises(ShapesValueError, match="method"):
         fit_map(galaxy_model, st.image, noise_sigma=1.0, flux=FLUX, method="lbfgs")
     with pytest.raises(ShapesValueError, match="exact_steps"):

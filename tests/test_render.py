@@ -680,6 +680,41 @@ def test_derivative_rule_equals_autodiff_of_the_formula(e):
     close(jax.vmap(jax.jacfwd(jax.jacfwd(new)))(batch), jax.vmap(jax.jacfwd(jax.jacfwd(ref)))(batch), "vmap")
 
 
+def test_normal_cdf_from_one_exp_is_exact_to_rounding():
+    """The renderer's Phi (a rational function times the exp it shares with phi) against
+    scipy's ndtr on a dense grid over the whole line: absolute error <= 6e-16 (ours is 4e-16
+    against mpmath, ndtr's 2e-16; a few ulp of 1: the pixel integrals are differences of such
+    values, so this is their accuracy in units of the flux); phi is the plain formula; the
+    tails go to 0 and 1 exactly."""
+    from scipy.special import ndtr
+
+    from numpyro_shapes import render
+
+    u = np.concatenate([np.linspace(-40.0, 40.0, 800_001), [-np.inf, np.inf, 0.0, -1e-300, 1e-300]])
+    phi, cdf = jax.jit(render._pdf_and_cdf)(jnp.asarray(u))
+    phi, cdf = np.asarray(phi), np.asarray(cdf)
+    assert np.max(np.abs(cdf - ndtr(u))) <= 6e-16
+    np.testing.assert_array_equal(cdf[-5:-3], [0.0, 1.0])
+    np.testing.assert_allclose(phi[:-5], np.exp(-0.5 * u[:-5] ** 2) / np.sqrt(2 * np.pi), rtol=1e-15, atol=1e-300)
+    # monotone to rounding (a rational fit could wiggle): no decrease beyond 2 ulp of 1
+    assert np.min(np.diff(cdf[:-5])) >= -4.5e-16
+    # NaN in, NaN out (an invalid galaxy must not render finite)
+    assert np.all(np.isnan(np.asarray(render._pdf_and_cdf(jnp.array([np.nan]))[1])))
+
+
+def test_compute_dtype_float32_is_a_cheap_approximation():
+    """compute_dtype="float32": within 1e-6 of the float64 image (relative to its peak), and
+    the result keeps the arguments' type; a non-floating type is a typed error."""
+    e, size, flux = jnp.array([0.3, -0.2]), 1.2, 10.0
+    ref = gaussian_image(e, size, flux, quad_order=12)
+    low = gaussian_image(e, size, flux, quad_order=12, compute_dtype="float32")
+    assert low.dtype == ref.dtype == jnp.float64
+    err = float(jnp.max(jnp.abs(low - ref)) / jnp.max(ref))
+    assert 0 < err < 1e-6
+    with pytest.raises(ShapesValueError, match="compute_dtype"):
+        gaussian_image(e, size, flux, compute_dtype="int32")
+
+
 # --------------------------------------------------------------------------------------
 # 7. jit and vmap
 # --------------------------------------------------------------------------------------
