@@ -372,8 +372,9 @@ def gaussian_image(
             rounding), for ``jax.experimental.jet``, which does not handle ``custom_jvp``
             functions.
         compute_dtype: floating type the pixel integrals are computed in (``None``: that of
-            the arguments). ``"float32"`` is about 2-3x faster on a CPU and good to ~1e-7 of
-            the peak pixel: a cheap approximation for the far-from-the-mode steps of a fit
+            the arguments). ``"float32"`` is good to ~1e-7 of the peak pixel and cheaper
+            (on the 2-core CPU it made the fast fit's Gauss–Newton steps only a few percent
+            faster; ``docs/api/render.md``): an approximation for the far-from-the-mode steps of a fit
             (``fit_map(coarse_kwargs={"render_dtype": "float32"})``), not a model to fit.
             The result has the arguments' type either way.
 
