@@ -220,7 +220,7 @@ def _cdf_sums_plain(c_f: jax.Array, c_p: jax.Array, m: jax.Array, s: jax.Array, 
     $m$ and $s$ is the same kind of sum ($du = \alpha + \beta u$ with $\alpha = -dm/s$,
     $\beta = -ds/s$; :func:`_shift_coefficients`), so the JVP rule calls it again with new
     coefficients: every order of derivative reuses the same $\Phi$, $\varphi$ and powers of $u$
-    (one ``erfc`` and one ``exp`` per node and edge) instead of differentiating ``erf`` through
+    (one $\Phi$ and one $\varphi$ per node and edge) instead of differentiating ``erf`` through
     every tangent. The coefficients' own dependence on the parameters (the marginal density
     and the Gauss–Legendre weights, ``(n, order)`` numbers) is left to JAX.
 
@@ -235,10 +235,15 @@ def _cdf_sums_plain(c_f: jax.Array, c_p: jax.Array, m: jax.Array, s: jax.Array, 
         ``(n, n + 1)``.
     """
     u = (edges - m[..., None]) / s
-    out = jnp.einsum("jk,jki->ji", c_f, 0.5 * erfc(-u / _SQRT2))
+    phi = jnp.exp(-0.5 * u * u) * _INV_SQRT_2PI if c_p.shape[0] else None
+    return _contract(c_f, c_p, u, 0.5 * erfc(-u / _SQRT2), phi)
+
+
+def _contract(c_f: jax.Array, c_p: jax.Array, u: jax.Array, cdf: jax.Array, phi: jax.Array | None) -> jax.Array:
+    r"""$\sum_k [c_F\,\Phi + \sum_n c_n u^n\varphi]$ given $u$, $\Phi(u)$, $\varphi(u)$ (``phi`` unused when ``c_p`` is empty)."""
+    out = jnp.einsum("jk,jki->ji", c_f, cdf)
     deg = c_p.shape[0]
     if deg:
-        phi = jnp.exp(-0.5 * u * u) * _INV_SQRT_2PI
         poly = c_p[deg - 1][..., None]
         for k in range(deg - 2, -1, -1):  # Horner: sum_n c_n u^n
             poly = poly * u + c_p[k][..., None]
@@ -286,14 +291,7 @@ def _cdf_sums_fast(c_f: jax.Array, c_p: jax.Array, m: jax.Array, s: jax.Array, e
     and one rational function per node and edge; equal to rounding, 4e-16 of the flux)."""
     u = (edges - m[..., None]) / s
     phi, cdf = _pdf_and_cdf(u)
-    out = jnp.einsum("jk,jki->ji", c_f, cdf)
-    deg = c_p.shape[0]
-    if deg:
-        poly = c_p[deg - 1][..., None]
-        for k in range(deg - 2, -1, -1):  # Horner: sum_n c_n u^n
-            poly = poly * u + c_p[k][..., None]
-        out = out + jnp.sum(poly * phi, axis=1)
-    return out
+    return _contract(c_f, c_p, u, cdf, phi)
 
 
 _cdf_sums = jax.custom_jvp(_cdf_sums_fast)
