@@ -59,6 +59,7 @@ __all__ = [
     "fit_map",
     "moments_ellipticity",
     "image_moments",
+    "adaptive_moments",
     "Moments",
     "ELLIPTICITY_SITES",
     "gaussian_observation",
@@ -187,7 +188,7 @@ class MapFit(NamedTuple):
 
 
 class Moments(NamedTuple):
-    """Unweighted-moment estimates used as starting points (see :func:`image_moments`)."""
+    """Moment estimates used as starting points (:func:`image_moments`, :func:`adaptive_moments`)."""
 
     e: jax.Array  # (2,) ellipticity, |e| <= max_abs
     size: jax.Array  # r with r^2 = Q_xx + Q_yy
@@ -218,6 +219,69 @@ def image_moments(image: jax.Array, *, pixel_scale: float = 1.0, max_abs: float 
     size = jnp.sqrt(qxx + qyy) * pixel_scale
     centroid = (jnp.stack([mx - 0.5 * nx, my - 0.5 * ny])) * pixel_scale
     return Moments(e, size, jnp.sum(image), centroid)
+
+
+def adaptive_moments(image: jax.Array, *, pixel_scale: float = 1.0, max_abs: float = 0.9, n_iter: int = 8) -> Moments:
+    r"""Starting values from Gaussian-weighted (adaptive) moments, the fixed point of HSM's iteration.
+
+    With the weight $W(\mathbf x) = \exp[-\tfrac12(\mathbf x - \bar{\mathbf x})^\top M^{-1}
+    (\mathbf x - \bar{\mathbf x})]$, the weighted centroid and second moments of a Gaussian
+    $I = S\,\mathcal N(\mathbf x_c, C)$ are those of the product
+    $\mathcal N(\mathbf x_c, C)\,W \propto \mathcal N\big(\cdot, (C^{-1} + M^{-1})^{-1}\big)$:
+    the centroid is $\mathbf x_c$ once $\bar{\mathbf x} = \mathbf x_c$, and the moments are
+    $Q_W = (C^{-1} + M^{-1})^{-1}$, so $M \leftarrow 2Q_W$ has the fixed point $M = C$ (its
+    error halves per iteration near it). ``n_iter`` iterations start from a round weight of one
+    pixel ($M = \mathbb 1$) at the unweighted centroid of the positive part; an update is
+    rejected if it leaves the stamp, makes the weight narrower than half a pixel or stops being
+    positive definite. Then, with the pixel's variance $1/12$ removed, $C \approx M - \mathbb 1/12$:
+    $e = (C_{xx} - C_{yy}, 2C_{xy})/(C_{xx} + C_{yy})$ (clipped to ``|e| <= max_abs``),
+    $r^2 = \operatorname{tr} C$, and the flux from
+    $\sum_p W_p I_p = S\,|\mathbb 1 + C M^{-1}|^{-1/2} = S/2$ at $M = C$. (For galaxies smaller
+    than a pixel, $r \lesssim 0.8$, the pixel sampling biases $e$ by up to 0.3; the fit's
+    second start, the round galaxy, covers them.)
+
+    The weight suppresses the noise far from the galaxy, which dominates the unweighted moments
+    of a small stamp: at S/N 20 on the paper's 10x10 stamps the size comes out 1.24 ± 0.06 for
+    r = 1.2 (unweighted: 2.7; ``tests/test_fit.py``), and :func:`fit_map`'s ``method="fast"`` converges in
+    fewer steps from it (``docs/api/fit.md``). Pure ``jnp``, fixed iteration count (``vmap``
+    it); finite for any finite stamp.
+    """
+    ny, nx = image.shape[-2:]
+    y, x = jnp.meshgrid(jnp.arange(ny) + 0.5, jnp.arange(nx) + 0.5, indexing="ij")
+    m0 = image_moments(image, max_abs=1.0)
+    lit = jnp.sum(jnp.maximum(image, 0.0)) > 0  # else (a blank stamp) the stamp's centre
+    mx, my = jnp.where(lit, m0.centroid[0], 0.0) + 0.5 * nx, jnp.where(lit, m0.centroid[1], 0.0) + 0.5 * ny
+    lim = float(max(nx, ny)) ** 2
+    mxx, myy, mxy = jnp.ones(()), jnp.ones(()), jnp.zeros(())  # a round weight of one pixel
+
+    def weight(mx, my, mxx, myy, mxy):
+        dx, dy = x - mx, y - my
+        return jnp.exp(-0.5 * (myy * dx * dx - 2.0 * mxy * dx * dy + mxx * dy * dy) / (mxx * myy - mxy * mxy))
+
+    def weighted(mx, my, mxx, myy, mxy):
+        wi = weight(mx, my, mxx, myy, mxy) * image
+        tot = jnp.sum(wi)
+        safe = jnp.where(tot > 0, tot, 1.0)
+        cx, cy = jnp.sum(wi * x) / safe, jnp.sum(wi * y) / safe
+        qxx = jnp.sum(wi * (x - cx) ** 2) / safe
+        qyy = jnp.sum(wi * (y - cy) ** 2) / safe
+        qxy = jnp.sum(wi * (x - cx) * (y - cy)) / safe
+        return tot, cx, cy, qxx, qyy, qxy
+
+    for _ in range(int(n_iter)):
+        tot, cx, cy, qxx, qyy, qxy = weighted(mx, my, mxx, myy, mxy)
+        qxx, qyy, qxy = 2.0 * qxx, 2.0 * qyy, 2.0 * qxy  # M <- 2 Q_W
+        good = (tot > 0) & (jnp.abs(cx - 0.5 * nx) < 0.5 * nx) & (jnp.abs(cy - 0.5 * ny) < 0.5 * ny)
+        good = good & (qxx > 0.25) & (qyy > 0.25) & (qxx < lim) & (qyy < lim) & (qxx * qyy - qxy * qxy > 1e-2 * qxx * qyy)
+        good = good & jnp.isfinite(qxx + qyy + qxy + cx + cy)
+        mx, my, mxx, myy, mxy = (jnp.where(good, a, b) for a, b in ((cx, mx), (cy, my), (qxx, mxx), (qyy, myy), (qxy, mxy)))
+    flux = 2.0 * jnp.sum(weight(mx, my, mxx, myy, mxy) * image)
+    cxx, cyy = jnp.maximum(mxx - 1.0 / 12.0, 1e-3), jnp.maximum(myy - 1.0 / 12.0, 1e-3)
+    e = jnp.stack([cxx - cyy, 2.0 * mxy]) / (cxx + cyy)
+    mod = jnp.linalg.norm(e)
+    e = jnp.where(mod > max_abs, e * max_abs / jnp.maximum(mod, 1e-300), e)
+    centroid = jnp.stack([mx - 0.5 * nx, my - 0.5 * ny]) * pixel_scale
+    return Moments(e, jnp.sqrt(cxx + cyy) * pixel_scale, flux, centroid)
 
 
 def moments_ellipticity(image: jax.Array, *, max_abs: float = 0.9) -> jax.Array:
@@ -251,12 +315,12 @@ def _latent_sites(model, kwargs, image, noise_sigma, key):
 
 
 def _candidates(sites, image, radii, n_angles: int, pixel_scale: float = 1.0):
-    """Candidate initial values: median init, and for an ellipticity site the moments
+    """Candidate initial values: median init, and for an ellipticity site the adaptive-moments
     estimate, the round galaxy and a polar grid (radii x angles; 1-D: ±radii)."""
     base = {k: v["value"] for k, v in sites.items()}
-    # Nuisance sites of the galaxy model start from the stamp's moments when they are
-    # inside the site's support (else from the prior's median).
-    mom = image_moments(image, pixel_scale=pixel_scale)
+    # Nuisance sites of the galaxy model start from the stamp's adaptive moments when they
+    # are inside the site's support (else from the prior's median).
+    mom = adaptive_moments(image, pixel_scale=pixel_scale)
     for name, guess in (("size", mom.size), ("flux", mom.flux), ("centroid", mom.centroid)):
         if name in sites and jnp.shape(sites[name]["value"]) == jnp.shape(guess):
             inside = jnp.all(sites[name]["fn"].support(guess))
@@ -516,7 +580,8 @@ def gaussian_observation(model: Callable, params: dict, obs_site: str = "image",
 _F_SLACK = 1e-13
 
 
-def _fit_one_fast(image, noise_sigma, *, model, kwargs, key, iterations, tol, boundary, exact_steps=1, coarse=(), at_mode=None):
+def _fit_one_fast(image, noise_sigma, *, model, kwargs, key, iterations, tol, boundary, exact_steps=1, coarse=(), at_mode=None,
+                  judge_last=True):
     r"""One galaxy: Levenberg–Marquardt (Gauss–Newton), then exact Newton steps.
 
     Objective $f(x) = \tfrac12\sum_p w_p\,[d_p - \mu_p(T(x))]^2 - \log p(T(x))$ with
@@ -535,6 +600,15 @@ def _fit_one_fast(image, noise_sigma, *, model, kwargs, key, iterations, tol, bo
     approximation, $f$ is re-evaluated with the model as given before the exact steps, and the
     exact steps and the diagnosis use the model as given, so the mode they converge to, its
     Hessian and its status are those of the model itself.
+
+    Without ``coarse``, the first step's linearisation is done at both starts and the better
+    start is the one with the lower $f$ there (the same choice as comparing $f$ alone, without
+    a separate render of each start).
+
+    ``judge_last=False`` (the quick first pass of :func:`fit_map`): the last proposed step is
+    diagnosed directly, with no separate evaluation of $f$ to judge it; if it did not decrease
+    $f$ the galaxy is reported ``MAX_ITERATIONS`` (and refitted by the caller), so a
+    ``CONVERGED`` result is the same point the judged diagnosis would return.
 
     ``at_mode(theta_flat, jac, hess_mu, weight, log_prior)``, if given, is evaluated on the
     diagnosis's own derivatives of the mean at the returned mode (model parameters,
@@ -595,32 +669,51 @@ def _fit_one_fast(image, noise_sigma, *, model, kwargs, key, iterations, tol, bo
     mean_gn = (lambda xf: observe(constrain(xf), coarse_kw)[0]) if coarse else mean_x  # noqa: E731
     lp_x = lambda xf: log_prior(constrain(xf))  # noqa: E731
 
-    # starts: the moments estimate and the round galaxy; keep the better.
-    f0 = jax.vmap(lambda xf: 0.5 * jnp.sum(weight * (d - mean_x(xf)) ** 2) - lp_x(xf))(x_cands)
-    best = jnp.argmin(jnp.where(jnp.isfinite(f0), f0, jnp.inf))
-    x_start = x_cands[best]
-    k = x_start.shape[0]
+    k = x_cands.shape[1]
     eye = jnp.eye(k)
+
+    def propose(x_acc, f_acc, g, h, lam):
+        """Levenberg–Marquardt step from the accepted point (|eigenvalues| of the curvature)."""
+        evals, evecs = jnp.linalg.eigh(h)
+        curv = jnp.maximum(jnp.abs(evals), 1e-12 * jnp.max(jnp.abs(evals)))
+        hp = (evecs * curv) @ evecs.T
+        delta = -jnp.linalg.solve(hp + lam * jnp.diag(jnp.diag(hp)), g)
+        x_new = jnp.where(jnp.all(jnp.isfinite(delta)), x_acc + delta, x_acc)
+        return (x_acc, f_acc, g, h, lam, x_new)
+
+    def judge(carry, f_t, g_t, h_t):
+        x_acc, f_acc, g, h, lam, x_try = carry
+        accept = f_t <= f_acc + _F_SLACK * jnp.maximum(1.0, jnp.abs(f_acc))  # rounding, not progress
+        x_acc, f_acc, g, h = (jnp.where(accept, a, b) for a, b in ((x_try, x_acc), (f_t, f_acc), (g_t, g), (h_t, h)))
+        lam = jnp.clip(jnp.where(accept, lam * 0.1, lam * 10.0), 1e-12, 1e12)
+        return x_acc, f_acc, g, h, lam
 
     def make_step(exact: bool):
         mean_fn = mean_x if exact else mean_gn
 
         def step(carry, _):
-            x_acc, f_acc, g, h, lam, x_try = carry
-            f_t, g_t, h_t = terms(mean_fn, lp_x, x_try, exact)
-            accept = f_t <= f_acc + _F_SLACK * jnp.maximum(1.0, jnp.abs(f_acc))  # rounding, not progress
-            x_acc, f_acc, g, h = (jnp.where(accept, a, b) for a, b in ((x_try, x_acc), (f_t, f_acc), (g_t, g), (h_t, h)))
-            lam = jnp.clip(jnp.where(accept, lam * 0.1, lam * 10.0), 1e-12, 1e12)
-            evals, evecs = jnp.linalg.eigh(h)
-            curv = jnp.maximum(jnp.abs(evals), 1e-12 * jnp.max(jnp.abs(evals)))
-            hp = (evecs * curv) @ evecs.T
-            delta = -jnp.linalg.solve(hp + lam * jnp.diag(jnp.diag(hp)), g)
-            x_new = jnp.where(jnp.all(jnp.isfinite(delta)), x_acc + delta, x_acc)
-            return (x_acc, f_acc, g, h, lam, x_new), None
+            return propose(*judge(carry, *terms(mean_fn, lp_x, carry[5], exact))), None
         return step
 
-    carry = (x_start, jnp.inf, jnp.zeros(k), eye, jnp.asarray(1e-3), x_start)
     n_gn = max(iterations - exact_steps, 0)
+    if coarse:
+        # starts: the moments estimate and the round galaxy; keep the better under the model itself
+        f0 = jax.vmap(lambda xf: 0.5 * jnp.sum(weight * (d - mean_x(xf)) ** 2) - lp_x(xf))(x_cands)
+        best = jnp.argmin(jnp.where(jnp.isfinite(f0), f0, jnp.inf))
+        x_start = x_cands[best]
+        carry = (x_start, jnp.inf, jnp.zeros(k), eye, jnp.asarray(1e-3), x_start)
+    else:
+        # the first step's linearisation at both starts; keep the better (its f is the comparison)
+        first_exact = n_gn == 0
+        f0, g0, h0 = jax.vmap(lambda xf: terms(mean_x, lp_x, xf, first_exact))(x_cands)
+        best = jnp.argmin(f0)
+        x_start = x_cands[best]
+        start = (x_start, jnp.inf, jnp.zeros(k), eye, jnp.asarray(1e-3), x_start)
+        carry = propose(*judge(start, f0[best], g0[best], h0[best]))
+        if first_exact:
+            exact_steps = exact_steps - 1
+        else:
+            n_gn = n_gn - 1
     if n_gn:
         carry, _ = jax.lax.scan(make_step(False), carry, None, length=n_gn)
         if coarse:  # the accepted point's f under the model itself, so the exact steps compare like with like
@@ -631,17 +724,26 @@ def _fit_one_fast(image, noise_sigma, *, model, kwargs, key, iterations, tol, bo
         carry, _ = jax.lax.scan(make_step(True), carry, None, length=exact_steps)
     x_acc, f_acc, _, _, _, x_try = carry
     # The last proposed step is not yet judged: diagnose both end points in the model's
-    # parameters and keep the better (exact Hessian for the status and the result).
+    # parameters and keep the better (exact Hessian for the status and the result), or, with
+    # judge_last=False, the proposal alone (not CONVERGED unless it decreased f).
     mean_t = lambda tf: observe(unravel_t(tf))[0]  # noqa: E731
     lp_t = lambda tf: log_prior(unravel_t(tf))  # noqa: E731
-    t_acc = ravel_pytree(constrain(x_acc))[0]
     t_try = ravel_pytree(constrain(x_try))[0]
-    f_t = 0.5 * jnp.sum(weight * (d - mean_t(t_try)) ** 2) - lp_t(t_try)
-    use_try = jnp.isfinite(f_t) & (f_t <= f_acc + _F_SLACK * jnp.maximum(1.0, jnp.abs(f_acc)))
-    theta_flat = jnp.where(use_try, t_try, t_acc)
+
+    def improves(f_new):
+        return jnp.isfinite(f_new) & (f_new <= f_acc + _F_SLACK * jnp.maximum(1.0, jnp.abs(f_acc)))
+
+    if judge_last:
+        t_acc = ravel_pytree(constrain(x_acc))[0]
+        f_t = 0.5 * jnp.sum(weight * (d - mean_t(t_try)) ** 2) - lp_t(t_try)
+        theta_flat = jnp.where(improves(f_t), t_try, t_acc)
+    else:
+        theta_flat = t_try
     f, g, h, (jac, hmu) = terms(mean_t, lp_t, theta_flat, True, derivs=True)
     theta = unravel_t(theta_flat)
     status, gn, dec = _status(theta, names, -f, -g, h, tol, boundary)
+    if not judge_last:
+        status = jnp.where((status == FitStatus.CONVERGED) & ~improves(f), jnp.int32(FitStatus.MAX_ITERATIONS), status)
     lp = log_density(model, (), model_kw, theta)[0]
     out = (theta, theta_flat, lp, gn, dec, h, jnp.int32(iterations), best.astype(jnp.int32), status)
     if at_mode is not None:
@@ -761,6 +863,7 @@ def fit_map(
     method: str = "robust",
     iterations: int | None = None,
     exact_steps: int = 3,
+    quick: tuple[int, int] | str | None = "auto",
     fallback: bool = True,
     coarse_kwargs: dict | None = None,
     **model_kwargs: Any,
@@ -800,6 +903,13 @@ def fit_map(
         iterations: steps of ``method="fast"`` (default 8 for up to two free parameters,
             else 16), the last ``exact_steps`` of them with the exact Hessian.
         exact_steps: exact-Hessian (Newton) steps at the end of ``method="fast"``.
+        quick: ``(iterations, exact_steps)`` of a shorter first pass of ``method="fast"``:
+            every galaxy is fitted with it first and only those it leaves short of
+            ``CONVERGED`` (the same test, ``λ² < tol`` at the exact Hessian) are fitted again,
+            from their starts, with ``iterations`` and ``exact_steps``. ``"auto"`` (default):
+            ``(5, 2)`` for up to two free parameters, else ``(8, 2)``; ``None``: one pass.
+            The refits run in chunks of ``min(batch_size, 256)`` whatever their number, so
+            they add one compilation, not one per count.
         fallback: with ``method="fast"``, refit every galaxy that did not converge with
             ``method="robust"`` (so the flags are the robust path's).
         coarse_kwargs: with ``method="fast"``, model arguments that override ``model_kwargs``
@@ -829,7 +939,8 @@ def _fit_with(at_mode, model, images, *, noise_sigma, **kwargs):
 
 
 def _fit_map(at_mode, model, images, noise_sigma, model_kwargs, *, radii, n_angles, n_starts, maxiter, gtol, newton_steps,
-             tol, boundary, edge_radii, batch_size, key, nan_policy, method, iterations, exact_steps, fallback, coarse_kwargs):
+             tol, boundary, edge_radii, batch_size, key, nan_policy, method, iterations, exact_steps, quick, fallback,
+             coarse_kwargs):
     """:func:`fit_map`, plus ``at_mode`` (``method="fast"`` only; see :func:`_fit_one_fast`).
 
     Returns:
@@ -894,10 +1005,23 @@ def _fit_map(at_mode, model, images, noise_sigma, model_kwargs, *, radii, n_angl
                     coarse=coarse)
         if at_mode is not None:
             fast["at_mode"] = at_mode
-        out = _run_chunks(_runner(model, model_kwargs, fast, per_gal, "fast"), images, sig, per_gal, int(batch_size))
+        passes = [fast]
+        q = _quick_schedule(quick, few, int(iterations), int(exact_steps))
+        if q is not None:
+            passes.insert(0, dict(fast, iterations=q[0], exact_steps=q[1], judge_last=False))
+        out, rows = None, np.arange(n)
+        for settings_k in passes:  # each pass refits, from its starts, what the last left unconverged
+            sub = sig[rows] if per_gal else sig
+            refit = out is not None  # fixed-length chunks: one compilation however many rows come back
+            bs = min(int(batch_size), _REFIT_CHUNK) if refit else int(batch_size)
+            got = _run_chunks(_runner(model, model_kwargs, settings_k, per_gal, "fast"), images[rows], sub, per_gal, bs, exact=refit)
+            out = got if out is None else jax.tree_util.tree_map(lambda a, b: a.at[rows].set(b), out, got)
+            rows = rows[np.asarray(got[8]) != FitStatus.CONVERGED]
+            if not rows.size:
+                break
         out, extra = (out[:9], out[9]) if at_mode is not None else (out, None)
         fast_rows = np.ones(n, bool)
-        redo = np.flatnonzero(np.asarray(out[-1]) != FitStatus.CONVERGED)
+        redo = rows
         if fallback and redo.size:
             sub = sig[redo] if per_gal else sig
             again = _run_chunks(_runner(model, model_kwargs, settings, per_gal), images[redo], sub, per_gal, int(batch_size))
@@ -912,6 +1036,26 @@ def _fit_map(at_mode, model, images, noise_sigma, model_kwargs, *, radii, n_angl
     noise_out = sig if per_gal else jnp.broadcast_to(sig, (n,) + sig.shape)
     return MapFit(theta, flat, lp, gn, dec, h, nit, best, status, noise_out, spec), extra, fast_rows
 
+
+def _quick_schedule(quick, few: bool, iterations: int, exact_steps: int) -> tuple[int, int] | None:
+    """``(iterations, exact_steps)`` of the quick first pass, or ``None`` (no shorter pass to make)."""
+    if isinstance(quick, str):
+        if quick != "auto":
+            raise ShapesValueError(f"quick must be 'auto', None or (iterations, exact_steps), got {quick!r}")
+        quick = (5, 2) if few else (8, 2)
+    if quick is None:
+        return None
+    try:
+        q_it, q_ex = (int(v) for v in quick)
+    except (TypeError, ValueError):
+        raise ShapesValueError(f"quick must be 'auto', None or (iterations, exact_steps), got {quick!r}") from None
+    if q_it < 1 or not 0 <= q_ex <= q_it:
+        raise ShapesValueError(f"quick needs iterations >= 1 and 0 <= exact_steps <= iterations, got {quick!r}")
+    return None if (q_it, q_ex) == (iterations, exact_steps) or q_it > iterations else (q_it, q_ex)
+
+
+#: Chunk length of the second pass of ``method="fast"`` (the quick pass's unconverged rows).
+_REFIT_CHUNK = 256
 
 #: Smallest compiled chunk: fewer stamps are padded up to it, so small calls (a handful of
 #: fallback refits, a short S/N point) share one compilation instead of compiling per size.
@@ -963,11 +1107,11 @@ def map_chunks(run: Callable, arrays: tuple, batch_size: int, *, threads: int = 
     return jax.tree_util.tree_map(lambda *a: jnp.asarray(np.concatenate(a)), *chunks)
 
 
-def _run_chunks(run, images, sig, per_gal: bool, batch_size: int):
+def _run_chunks(run, images, sig, per_gal: bool, batch_size: int, exact: bool = False):
     """Apply a compiled runner chunk by chunk (see :func:`map_chunks`); a shared ``sig`` is closed over."""
     if per_gal:
-        return map_chunks(run, (images, sig), batch_size)
-    return map_chunks(lambda img: run(img, sig), (images,), batch_size)
+        return map_chunks(run, (images, sig), batch_size, exact=exact)
+    return map_chunks(lambda img: run(img, sig), (images,), batch_size, exact=exact)
 
 
 _FIXED_SCALE: dict = {}

@@ -13,7 +13,7 @@ from numpyro.optim import Minimize
 
 from numpyro_shapes import EllipticityPrior, EllipticityPrior1D, galaxy_model, sims
 from numpyro_shapes.errors import ShapesPrecisionError, ShapesShapeError, ShapesValueError
-from numpyro_shapes.fit import FitStatus, fit_map, moments_ellipticity
+from numpyro_shapes.fit import FitStatus, adaptive_moments, fit_map, image_moments, moments_ellipticity
 from numpyro_shapes.render import flux_from_peak, gaussian_image
 
 E_REF = jnp.array([0.3, 0.0])
@@ -263,6 +263,59 @@ def test_moments_start_is_close_at_high_snr():
     img = gaussian_image(jnp.array([0.3, 0.2]), 2.0, 100.0, shape=(24, 24))
     e = moments_ellipticity(img)
     np.testing.assert_allclose(e, [0.3, 0.2], atol=0.02)
+
+
+@pytest.mark.parametrize("e, r", [((0.3, 0.2), 2.0), ((-0.5, 0.1), 3.0), ((0.3, 0.1), 1.2)])
+def test_adaptive_moments_recover_a_gaussian(e, r):
+    """Noise-free pixel-integrated Gaussians, centre off the pixel grid: the weighted-moment
+    fixed point M = C returns e, r, the flux and the centroid (to the pixel-window approximation
+    C_obs = C + 1/12, good to a few 1e-3 in e at r = 1.2)."""
+    n = 24 if r > 1.5 else 10
+    img = gaussian_image(jnp.array(e), r, 3.0, shape=(n, n), center=jnp.array([0.5 * n + 0.3, 0.5 * n - 0.2]))
+    m = adaptive_moments(img)
+    tol = 0.03 if r < 1.5 else 0.01
+    np.testing.assert_allclose(m.e, e, atol=tol)
+    np.testing.assert_allclose([m.size, m.flux], [r, 3.0], rtol=tol)
+    np.testing.assert_allclose(m.centroid, [0.3, -0.2], atol=tol)
+
+
+def test_adaptive_moments_suppress_the_noise_of_small_stamps():
+    """Paper stamps at S/N 20: the unweighted moments' size is dominated by the noise of the
+    whole stamp; the weighted one is within a few percent of r (mean over 400 stamps, its
+    standard error included), and a blank stamp gives finite values at the stamp centre."""
+    st = sims.noisy_stamps(jax.random.PRNGKey(5), jnp.tile(E_REF, (400, 1)), snr=20.0)
+    w = jax.vmap(adaptive_moments)(st.image)
+    u = jax.vmap(image_moments)(st.image)
+    size, se = float(jnp.mean(w.size)), float(jnp.std(w.size) / 20.0)
+    assert abs(size - 1.2) < 0.05 * 1.2 + 3 * se, size
+    assert float(jnp.mean(u.size)) > 1.5 * 1.2
+    assert float(jnp.mean(jnp.abs(w.e[:, 0] - 0.3))) < float(jnp.mean(jnp.abs(u.e[:, 0] - 0.3)))
+    blank = adaptive_moments(jnp.zeros((10, 10)))
+    assert all(np.all(np.isfinite(np.asarray(v))) for v in blank)
+    np.testing.assert_array_equal(blank.centroid, [0.0, 0.0])
+
+
+def test_quick_pass_refits_what_it_leaves_unconverged():
+    """quick=(4, 2) leaves some nu=10 MAP stamps unconverged; exactly those are refitted with the
+    full schedule (n_iter = 8) and equal the single-pass fit there, and the rest are converged by
+    the same test (lambda^2 < tol) and agree with the single pass to that tolerance."""
+    n = 64
+    st = sims.noisy_stamps(jax.random.PRNGKey(3), jnp.tile(E_REF, (n, 1)), snr=10.0)
+    kw = dict(noise_sigma=st.noise_sigma, flux=FLUX, prior=EllipticityPrior(0.3), method="fast", fallback=False)
+    one = fit_map(galaxy_model, st.image, quick=None, **kw)
+    two = fit_map(galaxy_model, st.image, quick=(4, 2), **kw)
+    nit = np.asarray(two.n_iter)
+    quick_rows, refit_rows = nit == 4, nit == 8
+    assert np.all(quick_rows | refit_rows) and 0 < refit_rows.sum() < n // 2, np.bincount(nit)
+    assert np.all(np.asarray(two.converged)[quick_rows])
+    for a, b in zip(jax.tree_util.tree_leaves(two[:-1]), jax.tree_util.tree_leaves(one[:-1])):
+        a, b = np.asarray(a)[refit_rows], np.asarray(b)[refit_rows]
+        np.testing.assert_allclose(a, b, rtol=1e-12, atol=1e-12) if a.dtype.kind == "f" else np.testing.assert_array_equal(a, b)
+    assert np.all(np.asarray(two.decrement)[quick_rows] < 1e-16)
+    np.testing.assert_allclose(np.asarray(two.flat)[quick_rows], np.asarray(one.flat)[quick_rows], atol=1e-7)
+    for bad in ("fast", (0, 0), (3, 4), 3):
+        with pytest.raises(ShapesValueError, match="quick"):
+            fit_map(galaxy_model, st.image[:2], quick=bad, **kw)
 
 
 def test_fit_errors(key):
