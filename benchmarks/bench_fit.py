@@ -46,14 +46,19 @@ def _hsm(images: np.ndarray) -> tuple[float, int]:
 
 
 def _time_fit(images, sigma, batch_size, **kw):
+    """Seconds for the fit after compilation, the compile time, and the result.
+
+    The first call fits every stamp (so whatever it compiles, the quick pass, the refits of
+    what it leaves and the robust fallback, is compiled before the timed call); its excess
+    over the timed second call is reported as the compile time."""
     t = time.perf_counter()
-    warm = fit_map(ns.galaxy_model, images[:batch_size], noise_sigma=sigma, batch_size=batch_size, **kw)
-    jax.block_until_ready(warm.flat)
-    compile_s = time.perf_counter() - t
+    jax.block_until_ready(fit_map(ns.galaxy_model, images, noise_sigma=sigma, batch_size=batch_size, **kw).flat)
+    first = time.perf_counter() - t
     t = time.perf_counter()
     res = fit_map(ns.galaxy_model, images, noise_sigma=sigma, batch_size=batch_size, **kw)
     jax.block_until_ready(res.flat)
-    return time.perf_counter() - t, compile_s, res
+    run = time.perf_counter() - t
+    return run, first - run, res
 
 
 def _rss_mib() -> float:
@@ -159,7 +164,7 @@ def main(argv=None) -> dict:
         out["correct"] = {"rate": rate_c, "fit_plus_correct_rate": rate_fc, "ratio": rate_fc / rate_hsm}
         # the same fit and correction in one pass (the terms from the fit's own derivatives)
         kw = dict(cases[name], batch_size=args.batch_size, noise_sigma=sigma)
-        jax.block_until_ready(ns.bias.fit_and_correct(ns.galaxy_model, images[: args.batch_size], **kw)[1].estimate)
+        jax.block_until_ready(ns.bias.fit_and_correct(ns.galaxy_model, images, **kw)[1].estimate)
         t = time.perf_counter()
         fused_fit, fused = ns.bias.fit_and_correct(ns.galaxy_model, images, **kw)
         jax.block_until_ready(fused.estimate)

@@ -14,7 +14,7 @@ minimum is a *different* point (the mode ``AutoLaplaceApproximation`` finds). He
 is $f(x) = -\log p(\hat I, T(x))$ **without** the Jacobian, whose minimiser is
 $T^{-1}(\hat\theta)$ exactly: $T$ only keeps the search inside the support (e.g. the unit disk).
 
-Per galaxy, from several starts (a moments estimate of $e$, the round galaxy, and a ring of
+Per galaxy, from several starts (an adaptive-moments estimate of $e$, the round galaxy, and a ring of
 ellipticities), BFGS (``numpyro.optim.Minimize``) runs to convergence; the best start is then
 polished by Newton steps on the exact Hessian with a backtracking line search. Convergence is
 checked here (``Minimize`` discards the optimiser's own flag) with the Newton decrement in the
@@ -879,7 +879,7 @@ def fit_map(
         radii: radii of the polar grid of candidate ellipticities (1-D models: ``±radii``).
         n_angles: angles per radius of that grid.
         n_starts: BFGS runs per galaxy, from the best candidates (the log density is
-            evaluated at every candidate: the moments estimate, ``e = 0`` and the grid).
+            evaluated at every candidate: the adaptive-moments estimate, ``e = 0`` and the grid).
         maxiter: BFGS iteration limit per start.
         gtol: BFGS gradient tolerance (the basin only; Newton steps give the precision).
         newton_steps: Newton polishing steps after BFGS (default 6 for up to two free
