@@ -248,9 +248,11 @@ def adaptive_moments(image: jax.Array, *, pixel_scale: float = 1.0, max_abs: flo
     """
     ny, nx = image.shape[-2:]
     y, x = jnp.meshgrid(jnp.arange(ny) + 0.5, jnp.arange(nx) + 0.5, indexing="ij")
-    m0 = image_moments(image, max_abs=1.0)
-    lit = jnp.sum(jnp.maximum(image, 0.0)) > 0  # else (a blank stamp) the stamp's centre
-    mx, my = jnp.where(lit, m0.centroid[0], 0.0) + 0.5 * nx, jnp.where(lit, m0.centroid[1], 0.0) + 0.5 * ny
+    pos = jnp.maximum(image, 0.0)
+    lit = jnp.sum(pos) > 0  # else (a blank stamp) the stamp's centre
+    tot0 = jnp.where(lit, jnp.sum(pos), 1.0)
+    mx = jnp.where(lit, jnp.sum(pos * x) / tot0, 0.5 * nx)
+    my = jnp.where(lit, jnp.sum(pos * y) / tot0, 0.5 * ny)
     lim = float(max(nx, ny)) ** 2
     mxx, myy, mxy = jnp.ones(()), jnp.ones(()), jnp.zeros(())  # a round weight of one pixel
 
@@ -580,6 +582,11 @@ def gaussian_observation(model: Callable, params: dict, obs_site: str = "image",
 _F_SLACK = 1e-13
 
 
+def _no_worse(f_new, f_ref):
+    """``f_new`` did not exceed ``f_ref`` by more than its rounding error (a kept step, not progress)."""
+    return f_new <= f_ref + _F_SLACK * jnp.maximum(1.0, jnp.abs(f_ref))
+
+
 def _fit_one_fast(image, noise_sigma, *, model, kwargs, key, iterations, tol, boundary, exact_steps=1, coarse=(), at_mode=None,
                   judge_last=True):
     r"""One galaxy: Levenberg–Marquardt (Gauss–Newton), then exact Newton steps.
@@ -683,7 +690,7 @@ def _fit_one_fast(image, noise_sigma, *, model, kwargs, key, iterations, tol, bo
 
     def judge(carry, f_t, g_t, h_t):
         x_acc, f_acc, g, h, lam, x_try = carry
-        accept = f_t <= f_acc + _F_SLACK * jnp.maximum(1.0, jnp.abs(f_acc))  # rounding, not progress
+        accept = _no_worse(f_t, f_acc)
         x_acc, f_acc, g, h = (jnp.where(accept, a, b) for a, b in ((x_try, x_acc), (f_t, f_acc), (g_t, g), (h_t, h)))
         lam = jnp.clip(jnp.where(accept, lam * 0.1, lam * 10.0), 1e-12, 1e12)
         return x_acc, f_acc, g, h, lam
@@ -731,7 +738,7 @@ def _fit_one_fast(image, noise_sigma, *, model, kwargs, key, iterations, tol, bo
     t_try = ravel_pytree(constrain(x_try))[0]
 
     def improves(f_new):
-        return jnp.isfinite(f_new) & (f_new <= f_acc + _F_SLACK * jnp.maximum(1.0, jnp.abs(f_acc)))
+        return jnp.isfinite(f_new) & _no_worse(f_new, f_acc)
 
     if judge_last:
         t_acc = ravel_pytree(constrain(x_acc))[0]
