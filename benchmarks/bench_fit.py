@@ -99,7 +99,7 @@ def main(argv=None) -> dict:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--n", type=int, default=10000, help="stamps (default 10000)")
     ap.add_argument("--snr", type=float, default=20.0)
-    ap.add_argument("--batch-size", type=int, default=1024)
+    ap.add_argument("--batch-size", type=int, default=512)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--cases", default="all", choices=["all", "fast", "robust"], help="which fit methods to time")
     ap.add_argument("--stream", type=int, default=0, help="also stream this many stamps through method='fast' in chunks")

@@ -260,15 +260,18 @@ def adaptive_moments(image: jax.Array, *, pixel_scale: float = 1.0, max_abs: flo
         dx, dy = x - mx, y - my
         return jnp.exp(-0.5 * (myy * dx * dx - 2.0 * mxy * dx * dy + mxx * dy * dy) / (mxx * myy - mxy * mxy))
 
+    # the weighted sums of 1, x, y, x^2, y^2, xy in one product (coordinates from the stamp's
+    # centre, so the central moments below lose no digits to cancellation)
+    xs, ys = (x - 0.5 * nx).ravel(), (y - 0.5 * ny).ravel()
+    basis = jnp.stack([jnp.ones_like(xs), xs, ys, xs * xs, ys * ys, xs * ys], axis=1)
+
     def weighted(mx, my, mxx, myy, mxy):
         wi = weight(mx, my, mxx, myy, mxy) * image
-        tot = jnp.sum(wi)
+        tot, sx, sy, sxx, syy, sxy = wi.ravel() @ basis
         safe = jnp.where(tot > 0, tot, 1.0)
-        cx, cy = jnp.sum(wi * x) / safe, jnp.sum(wi * y) / safe
-        qxx = jnp.sum(wi * (x - cx) ** 2) / safe
-        qyy = jnp.sum(wi * (y - cy) ** 2) / safe
-        qxy = jnp.sum(wi * (x - cx) * (y - cy)) / safe
-        return tot, cx, cy, qxx, qyy, qxy
+        cx, cy = sx / safe, sy / safe
+        qxx, qyy, qxy = sxx / safe - cx * cx, syy / safe - cy * cy, sxy / safe - cx * cy
+        return tot, cx + 0.5 * nx, cy + 0.5 * ny, qxx, qyy, qxy
 
     for _ in range(int(n_iter)):
         tot, cx, cy, qxx, qyy, qxy = weighted(mx, my, mxx, myy, mxy)
@@ -642,11 +645,21 @@ def _fit_one_fast(image, noise_sigma, *, model, kwargs, key, iterations, tol, bo
 
     coarse_kw = {**model_kw, **dict(coarse)}
 
-    weight = observe(constrain(x_cands[0]))[1]  # fixed scale (checked by fit_map)
+    _, scale0, mask0, tr0 = gaussian_observation(model, constrain(x_cands[0]), "image", **model_kw)
+    # a handlers.scale factor on the image site multiplies its log-likelihood, so its weights
+    lik_scale = 1.0 if tr0["image"].get("scale") is None else tr0["image"]["scale"]
+    plain = jnp.ndim(lik_scale) == 0  # else (a per-element scale) the log density is traced: one more render
+    weight = (lik_scale * mask0 / scale0**2).ravel() if plain else (mask0 / scale0**2).ravel()  # fixed sigma (checked by fit_map)
+    # the log density is -f plus the likelihood's normalisation
+    log_norm = -lik_scale * jnp.sum(jnp.where(mask0 > 0, jnp.log(scale0) + 0.5 * math.log(2.0 * math.pi), 0.0))
 
     def log_prior(theta):
+        """Every sample site but the image: the latent sites' priors and any other observed site
+        or ``numpyro.factor`` (with its ``handlers.scale``)."""
         tr = handlers.trace(handlers.seed(handlers.substitute(model, data=theta), key)).get_trace(**model_kw)
-        return sum(jnp.sum(tr[k]["fn"].log_prob(tr[k]["value"])) for k in names)
+        parts = [jnp.sum(v["fn"].log_prob(v["value"])) * (1.0 if v.get("scale") is None else v["scale"])
+                 for k, v in tr.items() if v["type"] == "sample" and k != "image"]
+        return sum(parts) if parts else jnp.zeros(())
 
     def terms(mean_fn, lp_fn, z, exact: bool, derivs: bool = False):
         """f, ∇f and curvature at z for mean μ(z) and log prior lp(z) (any parametrisation);
@@ -670,7 +683,7 @@ def _fit_one_fast(image, noise_sigma, *, model, kwargs, key, iterations, tol, bo
         if exact:
             h = h - jnp.einsum("p,pjk->jk", weight * r, hmu)
         out = (jnp.where(jnp.isfinite(f), f, jnp.inf), g, 0.5 * (h + h.T))
-        return out + ((jac, hmu),) if derivs else out
+        return out + ((jac, hmu), f) if derivs else out
 
     mean_x = lambda xf: observe(constrain(xf))[0]  # noqa: E731
     mean_gn = (lambda xf: observe(constrain(xf), coarse_kw)[0]) if coarse else mean_x  # noqa: E731
@@ -746,12 +759,12 @@ def _fit_one_fast(image, noise_sigma, *, model, kwargs, key, iterations, tol, bo
         theta_flat = jnp.where(improves(f_t), t_try, t_acc)
     else:
         theta_flat = t_try
-    f, g, h, (jac, hmu) = terms(mean_t, lp_t, theta_flat, True, derivs=True)
+    f, g, h, (jac, hmu), f_raw = terms(mean_t, lp_t, theta_flat, True, derivs=True)
     theta = unravel_t(theta_flat)
     status, gn, dec = _status(theta, names, -f, -g, h, tol, boundary)
     if not judge_last:
         status = jnp.where((status == FitStatus.CONVERGED) & ~improves(f), jnp.int32(FitStatus.MAX_ITERATIONS), status)
-    lp = log_density(model, (), model_kw, theta)[0]
+    lp = log_norm - f_raw if plain else log_density(model, (), model_kw, theta)[0]
     out = (theta, theta_flat, lp, gn, dec, h, jnp.int32(iterations), best.astype(jnp.int32), status)
     if at_mode is not None:
         out = out + (at_mode(theta_flat, jac, hmu, weight, lp_t),)
@@ -838,10 +851,17 @@ def _runner(model, kwargs, settings: dict, per_gal: bool, method: str = "robust"
                 return jax.vmap(one, in_axes=(0, 0 if per_gal else None))(images, sig)
 
         if len(_RUNNERS) >= _MAX_RUNNERS:
-            _RUNNERS.pop(next(iter(_RUNNERS)))
+            old = next(iter(_RUNNERS))
+            _RUNNERS.pop(old)
+            _WARM.difference_update({w for w in _WARM if w[0] == old})  # a new jit object traces again
         _RUNNERS[key] = (model, jit(run))  # holding the model keeps its id unique
     run = _RUNNERS[key][1]
-    return lambda images, sig: run(images, sig, traced)
+
+    def call(images, sig):
+        return run(images, sig, traced)
+
+    call.key, call.traced = key, traced  # for _run_chunks: which compiled program this is
+    return call
 
 
 def _spec_of(model, kwargs, image, noise_sigma, key) -> FitSpec:
@@ -864,7 +884,7 @@ def fit_map(
     tol: float = 1e-16,
     boundary: float = 1e-3,
     edge_radii: tuple[float, ...] = (0.99, 0.995, 0.999),
-    batch_size: int = 4096,
+    batch_size: int = 512,
     key: jax.Array | None = None,
     nan_policy: str = "raise",
     method: str = "robust",
@@ -896,7 +916,9 @@ def fit_map(
         edge_radii: ellipticity moduli probed (16 angles each) after the fit: if the density
             there beats the mode found, the supremum is at the edge and the galaxy is flagged
             ``ON_BOUNDARY`` (``()`` switches the probe off).
-        batch_size: galaxies per compiled chunk (bounds memory for large catalogues).
+        batch_size: galaxies per compiled chunk (bounds memory for large catalogues). Chunks run
+            on two threads; 256-512 is the fastest on the 2-core CPU (the derivative arrays of a
+            chunk stay in cache): 4096 was 10% slower for ``method="fast"`` (``docs/api/fit.md``).
         key: PRNG key for the median initialisation of non-ellipticity sites.
         nan_policy: ``"raise"`` (default) rejects NaN/inf pixels with a typed error;
             ``"flag"`` fits every stamp and flags those galaxies ``NON_FINITE``, leaving the
@@ -1077,7 +1099,7 @@ def chunk_size(n: int, batch_size: int) -> int:
     return min(b, max(MIN_CHUNK, 1 << max(int(n) - 1, 0).bit_length()))
 
 
-def map_chunks(run: Callable, arrays: tuple, batch_size: int, *, threads: int = 2, exact: bool = False):
+def map_chunks(run: Callable, arrays: tuple, batch_size: int, *, threads: int = 2, exact: bool = False, first_alone: bool = True):
     """``run(*chunk)`` over fixed-length chunks of the leading axis of ``arrays``, concatenated.
 
     The last (or only) chunk is padded by repeating its last row and the padding is dropped from
@@ -1085,7 +1107,9 @@ def map_chunks(run: Callable, arrays: tuple, batch_size: int, *, threads: int = 
     chunk they are dispatched from ``threads`` threads so both CPU cores work (XLA's CPU backend
     keeps one elementwise kernel on about one core); peak memory stays bounded by ``threads``
     chunks, whatever the catalogue size. ``exact=True`` uses ``batch_size`` itself as the chunk
-    length (one compilation for every call, however few rows).
+    length (one compilation for every call, however few rows). ``first_alone=False`` (for a
+    ``run`` already compiled for this chunk shape: no tracing left to do) sends the first chunk
+    to the threads with the rest.
     """
     n = arrays[0].shape[0]
     if n == 0:  # nothing to chunk: vmap handles the empty batch
@@ -1105,20 +1129,39 @@ def map_chunks(run: Callable, arrays: tuple, batch_size: int, *, threads: int = 
     # The first chunk runs alone: it traces and compiles ``run``. NumPyro's effect-handler
     # stack is one global per process, so two threads tracing a model at once corrupt each
     # other; every later chunk has the same shape and only executes the compiled program.
-    chunks = [chunk(starts[0])]
-    if len(starts) > 1 and threads > 1:
+    chunks = [chunk(starts[0])] if first_alone or len(starts) == 1 or threads <= 1 else []
+    rest = starts[len(chunks):]
+    if rest and threads > 1:
         with ThreadPoolExecutor(max_workers=threads) as pool:
-            chunks += list(pool.map(chunk, starts[1:]))
+            chunks += list(pool.map(chunk, rest))
     else:
-        chunks += [chunk(s) for s in starts[1:]]
+        chunks += [chunk(s) for s in rest]
     return jax.tree_util.tree_map(lambda *a: jnp.asarray(np.concatenate(a)), *chunks)
 
 
+#: Runner calls already traced and compiled: (runner key, chunk length, argument shapes).
+_WARM: set = set()
+
+
 def _run_chunks(run, images, sig, per_gal: bool, batch_size: int, exact: bool = False):
-    """Apply a compiled runner chunk by chunk (see :func:`map_chunks`); a shared ``sig`` is closed over."""
+    """Apply a compiled runner chunk by chunk (see :func:`map_chunks`); a shared ``sig`` is closed over.
+
+    The first call of a runner for a chunk shape runs its first chunk alone (it traces the
+    model); later calls start every chunk on the threads at once, so a catalogue of a few
+    chunks keeps both cores busy from the start."""
+    n = images.shape[0]
+    bs = max(int(batch_size), 1) if exact else chunk_size(max(n, 1), batch_size)
+    dists = jax.tree_util.tree_map(lambda a: (jnp.shape(a), str(jnp.result_type(a))), run.traced)
+    warm = (run.key, bs, images.shape[1:], str(images.dtype), jnp.shape(sig), per_gal, str(jax.tree_util.tree_structure(run.traced)),
+            tuple(jax.tree_util.tree_leaves(dists)))
+    first_alone = warm not in _WARM
     if per_gal:
-        return map_chunks(run, (images, sig), batch_size, exact=exact)
-    return map_chunks(lambda img: run(img, sig), (images,), batch_size, exact=exact)
+        out = map_chunks(run, (images, sig), batch_size, exact=exact, first_alone=first_alone)
+    else:
+        out = map_chunks(lambda img: run(img, sig), (images,), batch_size, exact=exact, first_alone=first_alone)
+    if n:
+        _WARM.add(warm)
+    return out
 
 
 _FIXED_SCALE: dict = {}

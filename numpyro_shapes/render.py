@@ -240,15 +240,20 @@ def _cdf_sums_plain(c_f: jax.Array, c_p: jax.Array, m: jax.Array, s: jax.Array, 
 
 
 def _contract(c_f: jax.Array, c_p: jax.Array, u: jax.Array, cdf: jax.Array, phi: jax.Array | None) -> jax.Array:
-    r"""$\sum_k [c_F\,\Phi + \sum_n c_n u^n\varphi]$ given $u$, $\Phi(u)$, $\varphi(u)$ (``phi`` unused when ``c_p`` is empty)."""
-    out = jnp.einsum("jk,jki->ji", c_f, cdf)
+    r"""$\sum_k [c_F\,\Phi + \sum_n c_n u^n\varphi]$ given $u$, $\Phi(u)$, $\varphi(u)$ (``phi`` unused when ``c_p`` is empty).
+
+    The plain sum (no $\varphi$ terms: a render) is written as a product and a reduction, which
+    XLA:CPU fuses with the evaluation of $\Phi$ into one loop; as an ``einsum`` it becomes a
+    batched product of tiny matrices, 2.4x slower on the 2-core CPU. The derivative sums keep
+    the ``einsum``: there the coefficients carry the tangent axis and one $\Phi$, $\varphi$
+    serves every tangent (``docs/api/render.md``, "Speed")."""
     deg = c_p.shape[0]
-    if deg:
-        poly = c_p[deg - 1][..., None]
-        for k in range(deg - 2, -1, -1):  # Horner: sum_n c_n u^n
-            poly = poly * u + c_p[k][..., None]
-        out = out + jnp.sum(poly * phi, axis=1)
-    return out
+    if not deg:
+        return jnp.sum(c_f[..., None] * cdf, axis=1)
+    poly = c_p[deg - 1][..., None]
+    for k in range(deg - 2, -1, -1):  # Horner: sum_n c_n u^n
+        poly = poly * u + c_p[k][..., None]
+    return jnp.einsum("jk,jki->ji", c_f, cdf) + jnp.sum(poly * phi, axis=1)
 
 
 #: $\operatorname{erfc}(x) = e^{-x^2} P(t)/Q(t)$, $t = 2/(2 + x)$, $x \ge 0$: a degree-7/7 rational
@@ -291,6 +296,8 @@ def _cdf_sums_fast(c_f: jax.Array, c_p: jax.Array, m: jax.Array, s: jax.Array, e
     and one rational function per node and edge; equal to rounding, 4e-16 of the flux)."""
     u = (edges - m[..., None]) / s
     phi, cdf = _pdf_and_cdf(u)
+    if c_p.shape[0]:  # a derivative sum: Phi and phi are computed once for all its tangents, not fused into each
+        u, phi, cdf = jax.lax.optimization_barrier((u, phi, cdf))
     return _contract(c_f, c_p, u, cdf, phi)
 
 

@@ -318,6 +318,41 @@ def test_quick_pass_refits_what_it_leaves_unconverged():
             fit_map(galaxy_model, st.image[:2], quick=bad, **kw)
 
 
+def _pulled_and_tempered(image=None, *, noise_sigma, flux, mask):
+    """The paper's galaxy with a ``numpyro.factor`` pulling e1 towards 0.5 and its masked
+    likelihood tempered by ``handlers.scale`` (a power posterior)."""
+    e = numpyro.sample("e", EllipticityPrior(0.3))
+    numpyro.factor("pull", -20.0 * (e[0] - 0.5) ** 2)
+    mean = gaussian_image(e, 1.2, flux, quad_order=12)
+    with numpyro.handlers.scale(scale=0.25):
+        numpyro.sample("image", dist.Normal(mean, noise_sigma).mask(mask).to_event(2), obs=image)
+
+
+def test_fast_path_objective_is_the_models_whole_log_density():
+    """method="fast" maximises the model's own log density, factors and scale handlers included
+    (here a factor, a tempered masked likelihood, and the whole model scaled by 3): at its mode
+    NumPyro's log density (autodiff of the trace) has a vanishing Newton decrement, its value is
+    the fit's ``log_density`` and its Hessian the fit's. (A fit that ignored the factor or the
+    scales sits about 0.1 away in e, with its Hessian off by the scale.)"""
+    n = 4
+    st = sims.noisy_stamps(jax.random.PRNGKey(5), jnp.tile(E_REF, (n, 1)), snr=20.0)
+    mask = np.ones((10, 10), bool)
+    mask[0, :4] = False
+    model, kw = numpyro.handlers.scale(_pulled_and_tempered, 3.0), dict(flux=FLUX, mask=mask)
+    res = fit_map(model, st.image, noise_sigma=st.noise_sigma, method="fast", fallback=False, **kw)
+    assert res.status_counts()["CONVERGED"] == n, res.status_counts()
+
+    def check(img, e):
+        lp = lambda e: log_density(model, (), dict(image=img, noise_sigma=st.noise_sigma, **kw), {"e": e})[0]  # noqa: E731
+        g, h = jax.grad(lp)(e), jax.hessian(lp)(e)
+        return lp(e), -g @ jnp.linalg.solve(h, g), h
+
+    lp, dec, h = jax.jit(jax.vmap(check))(st.image, res.params["e"])
+    assert np.all(np.asarray(dec) < 1e-14), dec
+    np.testing.assert_allclose(np.asarray(res.log_density), np.asarray(lp), rtol=1e-12)
+    np.testing.assert_allclose(np.asarray(res.hessian), -np.asarray(h), rtol=1e-8)
+
+
 def test_fit_errors(key):
     st = sims.noisy_stamps(key, E_REF, snr=20.0)
     with pytest.raises(ShapesShapeError, match="images"):
