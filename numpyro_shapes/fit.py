@@ -648,7 +648,7 @@ def _fit_one_fast(image, noise_sigma, *, model, kwargs, key, iterations, tol, bo
     _, scale0, mask0, tr0 = gaussian_observation(model, constrain(x_cands[0]), "image", **model_kw)
     # a handlers.scale factor on the image site multiplies its log-likelihood, so its weights
     lik_scale = 1.0 if tr0["image"].get("scale") is None else tr0["image"]["scale"]
-    plain = jnp.ndim(lik_scale) == 0  # else (a per-element scale) the log density is traced: one more render
+    plain = jnp.ndim(lik_scale) == 0  # a single stamp's site has a scalar scale; else the weights ignore it and the density is traced
     weight = (lik_scale * mask0 / scale0**2).ravel() if plain else (mask0 / scale0**2).ravel()  # fixed sigma (checked by fit_map)
     # the log density is -f plus the likelihood's normalisation
     log_norm = -lik_scale * jnp.sum(jnp.where(mask0 > 0, jnp.log(scale0) + 0.5 * math.log(2.0 * math.pi), 0.0))
@@ -918,7 +918,7 @@ def fit_map(
             ``ON_BOUNDARY`` (``()`` switches the probe off).
         batch_size: galaxies per compiled chunk (bounds memory for large catalogues). Chunks run
             on two threads; 256-512 is the fastest on the 2-core CPU (the derivative arrays of a
-            chunk stay in cache): 4096 was 10% slower for ``method="fast"`` (``docs/api/fit.md``).
+            chunk stay in cache): 4096 was about 10% slower than 256 for ``method="fast"`` (``docs/api/fit.md``).
         key: PRNG key for the median initialisation of non-ellipticity sites.
         nan_policy: ``"raise"`` (default) rejects NaN/inf pixels with a typed error;
             ``"flag"`` fits every stamp and flags those galaxies ``NON_FINITE``, leaving the

@@ -246,7 +246,7 @@ def _contract(c_f: jax.Array, c_p: jax.Array, u: jax.Array, cdf: jax.Array, phi:
     XLA:CPU fuses with the evaluation of $\Phi$ into one loop; as an ``einsum`` it becomes a
     batched product of tiny matrices, 2.4x slower on the 2-core CPU. The derivative sums keep
     the ``einsum``: there the coefficients carry the tangent axis and one $\Phi$, $\varphi$
-    serves every tangent (``docs/api/render.md``, "Speed")."""
+    serves every tangent (measured in ``docs/api/render.md``)."""
     deg = c_p.shape[0]
     if not deg:
         return jnp.sum(c_f[..., None] * cdf, axis=1)

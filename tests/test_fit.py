@@ -500,6 +500,24 @@ def test_chunking_pads_to_few_compiled_lengths():
     out = map_chunks(run, (a, jnp.arange(70.0)), 32)
     assert set(seen) == {32}  # the short last chunk is padded, not compiled at a new length
     np.testing.assert_array_equal(out["s"], a.sum(axis=1) + jnp.arange(70.0))
+    # a warm runner's chunks all start on the threads; the result is the same, in order
+    warm = map_chunks(run, (a, jnp.arange(70.0)), 32, first_alone=False)
+    np.testing.assert_array_equal(warm["s"], out["s"])
+
+
+def test_second_fit_starts_every_chunk_at_once_and_agrees():
+    """The first fit_map call of a runner marks it warm for its chunk shape; the second call
+    (chunks all on the threads at once) returns the first call's results bit for bit."""
+    from numpyro_shapes import fit as fit_mod
+
+    st = sims.noisy_stamps(jax.random.PRNGKey(11), jnp.tile(E_REF, (80, 1)), snr=20.0)
+    kw = dict(noise_sigma=st.noise_sigma, flux=FLUX, method="fast", quick=None, fallback=False, batch_size=32)
+    fit_mod._WARM.clear()
+    one = fit_map(galaxy_model, st.image, **kw)
+    assert len(fit_mod._WARM) == 1
+    two = fit_map(galaxy_model, st.image, **kw)
+    for x, y in zip(jax.tree_util.tree_leaves(one[:-1]), jax.tree_util.tree_leaves(two[:-1])):
+        np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
 
 
 def test_priors_differing_only_in_sigma_e_share_one_compiled_fit(key):
