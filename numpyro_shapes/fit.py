@@ -648,8 +648,11 @@ def _fit_one_fast(image, noise_sigma, *, model, kwargs, key, iterations, tol, bo
     _, scale0, mask0, tr0 = gaussian_observation(model, constrain(x_cands[0]), "image", **model_kw)
     # a handlers.scale factor on the image site multiplies its log-likelihood, so its weights
     lik_scale = 1.0 if tr0["image"].get("scale") is None else tr0["image"]["scale"]
-    plain = jnp.ndim(lik_scale) == 0  # a single stamp's site has a scalar scale; else the weights ignore it and the density is traced
-    weight = (lik_scale * mask0 / scale0**2).ravel() if plain else (mask0 / scale0**2).ravel()  # fixed sigma (checked by fit_map)
+    if jnp.ndim(lik_scale) != 0:  # static under jit: raised while tracing
+        raise ShapesValueError(
+            f"method='fast' needs a scalar handlers.scale on the observation site 'image', got shape {jnp.shape(lik_scale)}; "
+            "weight pixels with a noise_sigma map or a mask, or use method='robust'")
+    weight = (lik_scale * mask0 / scale0**2).ravel()  # fixed sigma (checked by fit_map)
     # the log density is -f plus the likelihood's normalisation
     log_norm = -lik_scale * jnp.sum(jnp.where(mask0 > 0, jnp.log(scale0) + 0.5 * math.log(2.0 * math.pi), 0.0))
 
@@ -764,7 +767,7 @@ def _fit_one_fast(image, noise_sigma, *, model, kwargs, key, iterations, tol, bo
     status, gn, dec = _status(theta, names, -f, -g, h, tol, boundary)
     if not judge_last:
         status = jnp.where((status == FitStatus.CONVERGED) & ~improves(f), jnp.int32(FitStatus.MAX_ITERATIONS), status)
-    lp = log_norm - f_raw if plain else log_density(model, (), model_kw, theta)[0]
+    lp = log_norm - f_raw
     out = (theta, theta_flat, lp, gn, dec, h, jnp.int32(iterations), best.astype(jnp.int32), status)
     if at_mode is not None:
         out = out + (at_mode(theta_flat, jac, hmu, weight, lp_t),)
@@ -1099,6 +1102,11 @@ def chunk_size(n: int, batch_size: int) -> int:
     return min(b, max(MIN_CHUNK, 1 << max(int(n) - 1, 0).bit_length()))
 
 
+def _chunk_length(n: int, batch_size: int, exact: bool) -> int:
+    """The compiled chunk length :func:`map_chunks` uses for ``n`` rows."""
+    return max(int(batch_size), 1) if exact else chunk_size(max(int(n), 1), batch_size)
+
+
 def map_chunks(run: Callable, arrays: tuple, batch_size: int, *, threads: int = 2, exact: bool = False, first_alone: bool = True):
     """``run(*chunk)`` over fixed-length chunks of the leading axis of ``arrays``, concatenated.
 
@@ -1114,7 +1122,7 @@ def map_chunks(run: Callable, arrays: tuple, batch_size: int, *, threads: int = 
     n = arrays[0].shape[0]
     if n == 0:  # nothing to chunk: vmap handles the empty batch
         return run(*arrays)
-    bs = max(int(batch_size), 1) if exact else chunk_size(n, batch_size)
+    bs = _chunk_length(n, batch_size, exact)
 
     def pad(a, m):
         return a if m == bs else jnp.concatenate([a, jnp.broadcast_to(a[-1:], (bs - m,) + a.shape[1:])])
@@ -1150,7 +1158,7 @@ def _run_chunks(run, images, sig, per_gal: bool, batch_size: int, exact: bool = 
     model); later calls start every chunk on the threads at once, so a catalogue of a few
     chunks keeps both cores busy from the start."""
     n = images.shape[0]
-    bs = max(int(batch_size), 1) if exact else chunk_size(max(n, 1), batch_size)
+    bs = _chunk_length(n, batch_size, exact)
     dists = jax.tree_util.tree_map(lambda a: (jnp.shape(a), str(jnp.result_type(a))), run.traced)
     warm = (run.key, bs, images.shape[1:], str(images.dtype), jnp.shape(sig), per_gal, str(jax.tree_util.tree_structure(run.traced)),
             tuple(jax.tree_util.tree_leaves(dists)))

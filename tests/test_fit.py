@@ -353,6 +353,22 @@ def test_fast_path_objective_is_the_models_whole_log_density():
     np.testing.assert_allclose(np.asarray(res.hessian), -np.asarray(h), rtol=1e-8)
 
 
+def _pixel_scaled(image=None, *, noise_sigma, flux):
+    """A likelihood scaled per pixel by ``handlers.scale`` (an array, not a number)."""
+    e = numpyro.sample("e", EllipticityPrior(0.3))
+    mean = gaussian_image(e, 1.2, flux, quad_order=12)
+    with numpyro.handlers.scale(scale=jnp.full((10, 10), 0.5)):
+        numpyro.sample("image", dist.Normal(mean, noise_sigma).to_event(2), obs=image)
+
+
+def test_fast_path_refuses_a_non_scalar_likelihood_scale():
+    """method="fast" folds a scale on the image site into its pixel weights, which needs a
+    number: an array scale is a typed error naming the site (the robust path takes it)."""
+    st = sims.noisy_stamps(jax.random.PRNGKey(6), jnp.tile(E_REF, (2, 1)), snr=20.0)
+    with pytest.raises(ShapesValueError, match="scalar handlers.scale on the observation site 'image'"):
+        fit_map(_pixel_scaled, st.image, noise_sigma=st.noise_sigma, flux=FLUX, method="fast", fallback=False)
+
+
 def test_fit_errors(key):
     st = sims.noisy_stamps(key, E_REF, snr=20.0)
     with pytest.raises(ShapesShapeError, match="images"):
