@@ -646,7 +646,7 @@ def _fit_one_fast(image, noise_sigma, *, model, kwargs, key, iterations, tol, bo
     coarse_kw = {**model_kw, **dict(coarse)}
 
     _, scale0, mask0, tr0 = gaussian_observation(model, constrain(x_cands[0]), "image", **model_kw)
-    # a handlers.scale factor on the image site multiplies its log-likelihood, so its weights
+    # a handlers.scale on the image site multiplies its log-likelihood, hence its weights w_p
     lik_scale = 1.0 if tr0["image"].get("scale") is None else tr0["image"]["scale"]
     if jnp.ndim(lik_scale) != 0:  # static under jit: raised while tracing
         raise ShapesValueError(
