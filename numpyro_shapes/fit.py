@@ -647,11 +647,7 @@ def _fit_one_fast(image, noise_sigma, *, model, kwargs, key, iterations, tol, bo
 
     _, scale0, mask0, tr0 = gaussian_observation(model, constrain(x_cands[0]), "image", **model_kw)
     # a handlers.scale on the image site multiplies its log-likelihood, hence its weights w_p
-    lik_scale = 1.0 if tr0["image"].get("scale") is None else tr0["image"]["scale"]
-    if jnp.ndim(lik_scale) != 0:  # static under jit: raised while tracing
-        raise ShapesValueError(
-            f"method='fast' needs a scalar handlers.scale on the observation site 'image', got shape {jnp.shape(lik_scale)}; "
-            "weight pixels with a noise_sigma map or a mask, or use method='robust'")
+    lik_scale = 1.0 if tr0["image"].get("scale") is None else tr0["image"]["scale"]  # a number (checked by fit_map)
     weight = (lik_scale * mask0 / scale0**2).ravel()  # fixed sigma (checked by fit_map)
     # the log density is -f plus the likelihood's normalisation
     log_norm = -lik_scale * jnp.sum(jnp.where(mask0 > 0, jnp.log(scale0) + 0.5 * math.log(2.0 * math.pi), 0.0))
@@ -1176,26 +1172,36 @@ _FIXED_SCALE: dict = {}
 
 
 def _check_fixed_scale(model, kwargs, image, noise_sigma, key) -> None:
-    """``method="fast"`` needs a Gaussian observation whose sigma does not depend on the latents.
+    """``method="fast"`` needs a Gaussian observation whose sigma does not depend on the latents,
+    and a scalar ``handlers.scale`` (if any) on the image site, which it folds into its pixel
+    weights.
 
-    The check differentiates the model once, eagerly (~0.2 s for ``galaxy_model``); its answer
-    is cached per model, arguments and stamp shape, so repeated calls (chunks, S/N points) pay
-    it once."""
+    The check traces and differentiates the model once, eagerly (~0.2 s for ``galaxy_model``);
+    its answer is cached per model, arguments and stamp shape, so repeated calls (chunks, S/N
+    points) pay it once."""
     ck = (id(model), _freeze(kwargs), tuple(jnp.shape(image)), tuple(jnp.shape(noise_sigma)))
     if ck not in _FIXED_SCALE:
         if len(_FIXED_SCALE) >= _MAX_RUNNERS:
             _FIXED_SCALE.pop(next(iter(_FIXED_SCALE)))
-        _FIXED_SCALE[ck] = (model, _scale_is_fixed(model, kwargs, image, noise_sigma, key))  # holding the model keeps its id unique
-    if not _FIXED_SCALE[ck][1]:
-        raise ShapesValueError("method='fast' needs the observation site's sigma to be fixed (it depends on a latent site); use method='robust'")
+        _FIXED_SCALE[ck] = (model, _fast_path_refusal(model, kwargs, image, noise_sigma, key))  # holding the model keeps its id unique
+    if _FIXED_SCALE[ck][1] is not None:
+        raise ShapesValueError(_FIXED_SCALE[ck][1])
 
 
-def _scale_is_fixed(model, kwargs, image, noise_sigma, key) -> bool:
+def _fast_path_refusal(model, kwargs, image, noise_sigma, key) -> str | None:
+    """Why ``method="fast"`` cannot fit this model (``None`` if it can)."""
     sites = _latent_sites(model, kwargs, image, noise_sigma, key)
     theta0 = {k: v["value"] for k, v in sites.items()}
     flat0, unravel = ravel_pytree(theta0)
+    tr = gaussian_observation(model, theta0, "image", image=image, noise_sigma=noise_sigma, **kwargs)[3]
+    lik_scale = tr["image"].get("scale")
+    if lik_scale is not None and jnp.ndim(lik_scale) != 0:
+        return (f"method='fast' needs a scalar handlers.scale on the observation site 'image', got shape {jnp.shape(lik_scale)}; "
+                "weight pixels with a noise_sigma map or a mask, or use method='robust'")
 
     def scale(tf):
         return gaussian_observation(model, unravel(tf), "image", image=image, noise_sigma=noise_sigma, **kwargs)[1]
 
-    return not np.any(np.asarray(jax.jacfwd(scale)(flat0)) != 0)
+    if np.any(np.asarray(jax.jacfwd(scale)(flat0)) != 0):
+        return "method='fast' needs the observation site's sigma to be fixed (it depends on a latent site); use method='robust'"
+    return None
