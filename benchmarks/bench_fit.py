@@ -9,7 +9,10 @@ Paper setup (10x10, r = 1.2, I0 = 1, e = (0.3, 0)) at S/N 20. Times, after compi
     in one pass (bias.fit_and_correct);
   * optionally (--stream N) N stamps simulated and fitted chunk by chunk, printing the
     resident memory after each chunk (bounded: it must not grow with N).
-Prints galaxies/s, the ratio to hsm, compile time and failure counts.
+Prints galaxies/s, the ratio to hsm, compile time and failure counts. Each timed call is
+paired with an hsm run on the same stamps right before it, and the ratio is the median of the
+per-pair ratios (``--reps``, default 3): this machine's speed drifts by tens of percent within
+minutes, so one hsm timing at the start does not measure the ratio.
 
     python benchmarks/bench_fit.py --n 10000
     python benchmarks/bench_fit.py --n 2000 --cases fast --stream 200000
@@ -45,20 +48,42 @@ def _hsm(images: np.ndarray) -> tuple[float, int]:
     return time.perf_counter() - t, fails
 
 
-def _time_fit(images, sigma, batch_size, **kw):
-    """Seconds for the fit after compilation, the compile time, and the result.
+def _paired(run, images: np.ndarray, reps: int) -> tuple[float, float, float]:
+    """``run()`` timed ``reps`` times, each right after hsm on the same stamps.
+
+    This machine's speed drifts by tens of percent within minutes, so a ratio against one
+    hsm timing at the start of the run is not a measurement. Each pair is timed back to back
+    and the ratio reported is the median of the per-pair ratios (hsm seconds / our seconds);
+    also returned: the median seconds of ``run`` and of hsm."""
+    t_run, t_hsm = [], []
+    for _ in range(max(int(reps), 1)):
+        t_hsm.append(_hsm(images)[0])
+        t = time.perf_counter()
+        run()
+        t_run.append(time.perf_counter() - t)
+    ratios = [h / r for h, r in zip(t_hsm, t_run)]
+    return float(np.median(ratios)), float(np.median(t_run)), float(np.median(t_hsm))
+
+
+def _time_fit(images, sigma, batch_size, reps: int = 1, **kw):
+    """Median ratio to hsm, median seconds for the fit after compilation, the compile time,
+    and the result.
 
     The first call fits every stamp (so whatever it compiles, the quick pass, the refits of
-    what it leaves and the robust fallback, is compiled before the timed call); its excess
-    over the timed second call is reported as the compile time."""
+    what it leaves and the robust fallback, is compiled before the timed calls); its excess
+    over the median timed call is reported as the compile time. Each timed call is paired with
+    an hsm run on the same stamps (:func:`_paired`)."""
+    out = []
+
+    def fit():
+        out.append(fit_map(ns.galaxy_model, images, noise_sigma=sigma, batch_size=batch_size, **kw))
+        jax.block_until_ready(out[-1].flat)
+
     t = time.perf_counter()
-    jax.block_until_ready(fit_map(ns.galaxy_model, images, noise_sigma=sigma, batch_size=batch_size, **kw).flat)
+    fit()
     first = time.perf_counter() - t
-    t = time.perf_counter()
-    res = fit_map(ns.galaxy_model, images, noise_sigma=sigma, batch_size=batch_size, **kw)
-    jax.block_until_ready(res.flat)
-    run = time.perf_counter() - t
-    return run, first - run, res
+    ratio, run, _ = _paired(fit, images, reps)
+    return ratio, run, first - run, out[-1]
 
 
 def _rss_mib() -> float:
@@ -102,6 +127,7 @@ def main(argv=None) -> dict:
     ap.add_argument("--batch-size", type=int, default=512)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--cases", default="all", choices=["all", "fast", "robust"], help="which fit methods to time")
+    ap.add_argument("--reps", type=int, default=3, help="timed calls per case, each paired with an hsm run (default 3)")
     ap.add_argument("--stream", type=int, default=0, help="also stream this many stamps through method='fast' in chunks")
     args = ap.parse_args(argv)
 
@@ -140,17 +166,17 @@ def main(argv=None) -> dict:
     out = {"hsm_rate": rate_hsm, "hsm_failures": int(hsm_fail)}
     map_fit = None
     for name, kw in cases.items():
-        t, comp, res = _time_fit(images, sigma, args.batch_size, **kw)
+        ratio, t, comp, res = _time_fit(images, sigma, args.batch_size, reps=args.reps, **kw)
         rate = args.n / t
         c = res.status_counts()
         bad = args.n - c["CONVERGED"]
-        print(f"{name:28s}: {rate:10.1f} gal/s   ratio to hsm {rate / rate_hsm:7.4f}   compile {comp:6.1f} s   "
+        print(f"{name:28s}: {rate:10.1f} gal/s   ratio to hsm {ratio:7.4f}   compile {comp:6.1f} s   "
               f"not converged {bad} {dict((k, v) for k, v in c.items() if v and k != 'CONVERGED')}", flush=True)
-        out[name] = {"rate": rate, "ratio": rate / rate_hsm, "compile_s": comp, "status": c, "seconds": t}
+        out[name] = {"rate": rate, "ratio": ratio, "compile_s": comp, "status": c, "seconds": t}
         if "2-free MAP" in name and map_fit is None:  # the first MAP case gets the correction timing
-            map_fit = (name, t, res)
+            map_fit = (name, t, ratio, res)
     if map_fit is not None:
-        name, t_fit, res = map_fit
+        name, t_fit, ratio_fit, res = map_fit
         t = time.perf_counter()
         jax.block_until_ready(ns.bias.correct(res).estimate)  # compile + run
         t_first = time.perf_counter() - t
@@ -160,24 +186,27 @@ def main(argv=None) -> dict:
         rate_c = args.n / t_corr
         rate_fc = args.n / (t_fit + t_corr)
         print(f"{'correct(order=1)':28s}: {rate_c:10.1f} gal/s   (first call incl. compile {t_first:.1f} s)")
-        print(f"{name + ' + correct':28s}: {rate_fc:10.1f} gal/s   ratio to hsm {rate_fc / rate_hsm:7.4f}")
-        out["correct"] = {"rate": rate_c, "fit_plus_correct_rate": rate_fc, "ratio": rate_fc / rate_hsm}
+        print(f"{name + ' + correct':28s}: {rate_fc:10.1f} gal/s   ratio to hsm {ratio_fit * t_fit / (t_fit + t_corr):7.4f}")
+        out["correct"] = {"rate": rate_c, "fit_plus_correct_rate": rate_fc, "ratio": ratio_fit * t_fit / (t_fit + t_corr)}
         # the same fit and correction in one pass (the terms from the fit's own derivatives)
         kw = dict(cases[name], batch_size=args.batch_size, noise_sigma=sigma)
-        jax.block_until_ready(ns.bias.fit_and_correct(ns.galaxy_model, images, **kw)[1].estimate)
-        t = time.perf_counter()
-        fused_fit, fused = ns.bias.fit_and_correct(ns.galaxy_model, images, **kw)
-        jax.block_until_ready(fused.estimate)
-        t_fused = time.perf_counter() - t
+        fused_out = []
+
+        def fused_run():
+            fused_out.append(ns.bias.fit_and_correct(ns.galaxy_model, images, **kw)[1])
+            jax.block_until_ready(fused_out[-1].estimate)
+
+        fused_run()  # compile
+        ratio_f, t_fused, _ = _paired(fused_run, images, args.reps)
         rate_f = args.n / t_fused
-        same = float(np.nanmax(np.abs(np.asarray(fused.estimate) - np.asarray(ns.bias.correct(res).estimate))))
-        print(f"{name + ', fit_and_correct':28s}: {rate_f:10.1f} gal/s   ratio to hsm {rate_f / rate_hsm:7.4f}   "
+        same = float(np.nanmax(np.abs(np.asarray(fused_out[-1].estimate) - np.asarray(ns.bias.correct(res).estimate))))
+        print(f"{name + ', fit_and_correct':28s}: {rate_f:10.1f} gal/s   ratio to hsm {ratio_f:7.4f}   "
               f"max |difference| from fit + correct {same:.1e}")
-        out["fit_and_correct"] = {"rate": rate_f, "ratio": rate_f / rate_hsm, "max_abs_difference": same}
+        out["fit_and_correct"] = {"rate": rate_f, "ratio": ratio_f, "max_abs_difference": same}
     if args.cases in ("all", "fast"):
         # the cost of the second-order transform (1-D fits, as in the paper)
         one_d = dict(flux=flux, free="e1", prior=ns.EllipticityPrior1D(0.3), method="fast")
-        t_fit, _, res1 = _time_fit(images, sigma, args.batch_size, **one_d)
+        _, t_fit, _, res1 = _time_fit(images, sigma, args.batch_size, **one_d)
         for order in (1, 2):
             jax.block_until_ready(ns.bias.correct(res1, order=order).estimate)  # compile
             t = time.perf_counter()

@@ -32,17 +32,24 @@ remaining integrand is as smooth as the profile allows. Everything is pure ``jnp
 The sum over nodes of $\Phi$ at every edge carries its own derivative rule (``_cdf_sums``):
 derivatives of $\Phi(u)$ are polynomials in $u$ times $\varphi(u)$, so every order of
 derivative reuses one evaluation of $\Phi$ and $\varphi$ per node and edge (a fit's exact
-Hessian costs 2× a render instead of 4×; ``docs/api/render.md``).
+Hessian costs 2× a render instead of 4×; ``docs/api/render.md``). With a free centroid the
+second and higher derivatives come instead from the heat equation
+$\partial\mathcal{N}/\partial C_{ij} = \tfrac12\partial^2\mathcal{N}/\partial c_i\partial c_j$, which
+turns every derivative into a centroid derivative: 15 node sums for all second derivatives
+however many parameters are free (``_render_square``).
 """
 
 from __future__ import annotations
 
+import functools
+import itertools
 import math
 from typing import NamedTuple, Sequence
 
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jax.custom_derivatives import SymbolicZero
 from jax.scipy.special import erfc
 
 from .errors import (
@@ -312,8 +319,9 @@ def _cdf_sums_jvp(primals, tangents):
     return _cdf_sums(c_f, c_p, m, s, edges), _cdf_sums(dc_f, moved, m, s, edges)
 
 
-def _render_square(cov: jax.Array, center: jax.Array, n: int, order: int, custom_derivatives: bool = True) -> jax.Array:
-    """Unit-flux pixel integrals on an ``n x n`` grid of unit pixels, ``[y, x]``."""
+def _render_square_direct(cov: jax.Array, center: jax.Array, n: int, order: int, custom_derivatives: bool = True) -> jax.Array:
+    """Unit-flux pixel integrals on an ``n x n`` grid of unit pixels, ``[y, x]``; with
+    ``custom_derivatives``, differentiated by the node-sum rule of :func:`_cdf_sums` at every order."""
     cxx, cyy, cxy = cov[0, 0], cov[1, 1], cov[0, 1]
     # Quadrature along the wider axis; the other is done exactly with erf.
     swap = cxx > cyy  # True: quadrature along x
@@ -336,6 +344,167 @@ def _render_square(cov: jax.Array, center: jax.Array, n: int, order: int, custom
     cum = cdf_sums(dens * w, jnp.zeros((0,) + q.shape, cov.dtype), m, s, edges)  # (n, n + 1)
     p_qa = cum[:, 1:] - cum[:, :-1]
     return jnp.where(swap, p_qa.T, p_qa)
+
+
+
+def _render_square(cov: jax.Array, center: jax.Array, n: int, order: int, custom_derivatives: bool = True) -> jax.Array:
+    """Unit-flux pixel integrals on an ``n x n`` grid of unit pixels, ``[y, x]``.
+
+    With ``custom_derivatives``: the value and first derivatives by the node-sum rule
+    (:func:`_cdf_sums`); second and higher derivatives by the same rule when the centroid is
+    fixed (its tangent is a symbolic zero), else from the heat equation
+    (:func:`_heat_partials`), whose node sums do not grow with the number of tangents. Both
+    are exact derivatives of the same quadrature (``docs/api/render.md``)."""
+    if not custom_derivatives:
+        return _render_square_direct(cov, center, n, order, False)
+    return _render_ruled(cov, center, n, order)
+
+
+#: Derivative in the render inputs $x = (C_{xx}, C_{yy}, C_{xy}, c_x, c_y)$ as a centroid
+#: derivative (heat equation): ``(factor, a, b)`` for $\text{factor}\cdot\partial_{c_x}^a\partial_{c_y}^b$.
+_HEAT_OPS = ((0.5, 2, 0), (0.5, 0, 2), (1.0, 1, 1), (1.0, 1, 0), (1.0, 0, 1))
+
+
+def _hermite(n_max: int, z: jax.Array) -> list[jax.Array]:
+    r"""Probabilists' Hermite polynomials $\mathrm{He}_0 \ldots \mathrm{He}_{n_\max}$ at $z$
+    ($\mathrm{He}_{k+1} = z\,\mathrm{He}_k - k\,\mathrm{He}_{k-1}$)."""
+    out = [jnp.ones_like(z), z]
+    for k in range(1, n_max):
+        out.append(z * out[k] - k * out[k - 1])
+    return out[: n_max + 1]
+
+
+def _centroid_derivatives(x: jax.Array, n: int, order: int, max_order: int) -> dict:
+    r"""$\{(a, b): \partial_{c_x}^a\partial_{c_y}^b P\}$ (``image[y, x]``) for $a + b \le$ ``max_order``.
+
+    In the quadrature frame (axis $q$, analytic axis $a$, $z = (q - c_q)/\sigma_q$,
+    $u = (a_i - m(q))/s$, $\rho$ the marginal density at the nodes, $W$ their weights) the
+    cumulative node sum is $\sum_k W\rho\,\Phi(u)$, and
+    $\partial_{c_q} = $ (on $\rho$: $\mathrm{He}$ factors) $+$ (on $u$: slope$/s$),
+    $\partial_{c_a} = -\tfrac1s\,\partial_u$, so
+
+    $$D_q^\alpha D_a^\gamma\,\mathrm{cum} = \sum_{l\le\alpha}\binom{\alpha}{l}
+    \Big(\frac{\mathrm{slope}}{s}\Big)^{l}\Big(-\frac1s\Big)^{\gamma} M_{\alpha-l,\,l+\gamma},
+    \qquad M_{p,r} = \sum_k W\rho\,\frac{\mathrm{He}_p(z)}{\sigma_q^p}\,\Phi^{(r)}(u),$$
+
+    with $\Phi^{(r)}(u) = (-1)^{r-1}\mathrm{He}_{r-1}(u)\,\varphi(u)$. Pixels are differences
+    of cum over the edges. The nodes are fixed, so these are exact derivatives of the
+    quadrature, not of the integral."""
+    cxx, cyy, cxy, cx, cy = x[0], x[1], x[2], x[3], x[4]
+    swap = cxx > cyy  # as _render_square_direct: quadrature along x
+    cqq = jnp.where(swap, cxx, cyy)
+    cq = jnp.where(swap, cx, cy)
+    ca = jnp.where(swap, cy, cx)
+    s = jnp.sqrt((cxx * cyy - cxy**2) / cqq)
+    slope = cxy / cqq
+    sq = jnp.sqrt(cqq)
+    t, w = np.polynomial.legendre.leggauss(order)
+    t = jnp.asarray(0.5 * (t + 1.0), x.dtype)
+    w = jnp.asarray(0.5 * w, x.dtype)
+    edges = jnp.arange(n + 1, dtype=x.dtype)
+    q = t[:, None] + jnp.arange(n, dtype=x.dtype)[None, :]  # (order, n): the node axis first
+    z = (q - cq) / sq
+    rho_w = w[:, None] * jnp.exp(-0.5 * z * z) / jnp.sqrt(2.0 * jnp.pi * cqq)
+    u = (edges - (ca + slope * (q - cq))[..., None]) / s  # (order, n, n + 1)
+    phi, cdf = _pdf_and_cdf(u)
+    u, phi, cdf = jax.lax.optimization_barrier((u, phi, cdf))  # one Phi, phi for every sum
+    he_z = _hermite(max_order, z)
+    he_u = _hermite(max_order - 1, u) if max_order > 1 else [jnp.ones_like(u)]
+    a_p = [rho_w * he_z[p] / sq**p for p in range(max_order + 1)]
+    b_r = [cdf] + [(-1.0) ** (r - 1) * he_u[r - 1] * phi for r in range(1, max_order + 1)]
+    m_pr = {(p, r): jnp.sum(a_p[p][..., None] * b_r[r], axis=0)
+            for p in range(max_order + 1) for r in range(max_order + 1 - p)}
+    d_qa = {}
+    for al in range(max_order + 1):
+        for ga in range(max_order + 1 - al):
+            cum = sum(math.comb(al, l) * (slope / s) ** l * (-1.0 / s) ** ga * m_pr[al - l, l + ga] for l in range(al + 1))
+            d_qa[al, ga] = cum[:, 1:] - cum[:, :-1]
+    return {(a, b): jnp.where(swap, d_qa[a, b].T, d_qa[b, a]) for (a, b) in d_qa}
+
+
+def _input_tensor(d_c: dict, k: int, n: int) -> jax.Array:
+    """``(5,)*k + (n, n)``: every k-th partial derivative in $x$ from the centroid derivatives."""
+    ent = [math.prod(_HEAT_OPS[i][0] for i in idx)
+           * d_c[sum(_HEAT_OPS[i][1] for i in idx), sum(_HEAT_OPS[i][2] for i in idx)]
+           for idx in itertools.product(range(5), repeat=k)]
+    return jnp.stack(ent).reshape((5,) * k + (n, n))
+
+
+@functools.partial(jax.custom_jvp, nondiff_argnums=(1, 2, 3))
+def _heat_partials(x: jax.Array, n: int, order: int, k: int) -> jax.Array:
+    r"""All $k$-th partials of the render in $x = (C_{xx}, C_{yy}, C_{xy}, c_x, c_y)$:
+    $\partial/\partial C_{xx} = \tfrac12\partial_{c_x}^2$, $\partial/\partial C_{yy} = \tfrac12\partial_{c_y}^2$,
+    $\partial/\partial C_{xy} = \partial_{c_x}\partial_{c_y}$ (the heat equation
+    $\partial\mathcal{N}/\partial C_{ij} = \tfrac12\,\partial^2\mathcal{N}/\partial c_i\partial c_j$,
+    pointwise, hence for the quadrature), so they are centroid derivatives of order $\le 2k$.
+    Its own derivative is the next partial, to any order."""
+    return _input_tensor(_centroid_derivatives(x, n, order, 2 * k), k, n)
+
+
+@_heat_partials.defjvp
+def _heat_partials_jvp(n, order, k, primals, tangents):
+    (x,), (dx,) = primals, tangents
+    return _heat_partials(x, n, order, k), jnp.tensordot(dx, _heat_partials(x, n, order, k + 1), axes=(0, 0))
+
+
+@functools.partial(jax.custom_jvp, nondiff_argnums=(1, 2))
+def _heat_first_and_second(x: jax.Array, n: int, order: int) -> tuple[jax.Array, jax.Array]:
+    """First and second partials in $x$ from one set of node sums (centroid orders <= 4)."""
+    d_c = _centroid_derivatives(x, n, order, 4)
+    return _input_tensor(d_c, 1, n), _input_tensor(d_c, 2, n)
+
+
+@_heat_first_and_second.defjvp
+def _heat_first_and_second_jvp(n, order, primals, tangents):
+    (x,), (dx,) = primals, tangents
+    t1, t2 = _heat_first_and_second(x, n, order)
+    t3 = _heat_partials(x, n, order, 3)
+    return (t1, t2), (jnp.tensordot(dx, t2, axes=(0, 0)), jnp.tensordot(dx, t3, axes=(0, 0)))
+
+
+def _inputs(cov: jax.Array, center: jax.Array) -> jax.Array:
+    return jnp.stack([cov[0, 0], cov[1, 1], cov[0, 1], center[0], center[1]])
+
+
+def _render_of_inputs(x: jax.Array, n: int, order: int) -> jax.Array:
+    cov = jnp.stack([jnp.stack([x[0], x[2]]), jnp.stack([x[2], x[1]])])
+    return _render_square_direct(cov, x[3:], n, order, True)
+
+
+@functools.partial(jax.custom_jvp, nondiff_argnums=(2, 3))
+def _render_and_tangent(x: jax.Array, dx: jax.Array, n: int, order: int) -> tuple[jax.Array, jax.Array]:
+    r"""$(P(x), \partial_x P\cdot dx)$ by the node-sum rule; differentiated once more,
+    $d(\partial_x P\cdot dx) = \partial_x^2 P[dx, x_t] + \partial_x P\cdot dx_t$ from the heat
+    equation (:func:`_heat_first_and_second`)."""
+    return jax.jvp(lambda y: _render_of_inputs(y, n, order), (x,), (dx,))
+
+
+@_render_and_tangent.defjvp
+def _render_and_tangent_jvp(n, order, primals, tangents):
+    (x, dx), (xt, dxt) = primals, tangents
+    t1, t2 = _heat_first_and_second(x, n, order)
+    return _render_and_tangent(x, dx, n, order), (
+        jnp.tensordot(xt, t1, axes=(0, 0)),
+        jnp.einsum("a,b,abij->ij", dx, xt, t2) + jnp.tensordot(dxt, t1, axes=(0, 0)),
+    )
+
+
+@functools.partial(jax.custom_jvp, nondiff_argnums=(2, 3))
+def _render_ruled(cov: jax.Array, center: jax.Array, n: int, order: int) -> jax.Array:
+    return _render_square_direct(cov, center, n, order, True)
+
+
+def _render_ruled_jvp(n, order, primals, tangents):
+    cov, center = primals
+    dcov, dcenter = (jnp.zeros_like(p) if type(t) is SymbolicZero else t for p, t in zip(primals, tangents))
+    if type(tangents[1]) is SymbolicZero:
+        # a fixed centroid: the node-sum rule at every order (fewer sums than the heat
+        # equation's for tangents in the covariance alone)
+        return jax.jvp(lambda c: _render_square_direct(c, center, n, order, True), (cov,), (dcov,))
+    return _render_and_tangent(_inputs(cov, center), _inputs(dcov, dcenter), n, order)
+
+
+_render_ruled.defjvp(_render_ruled_jvp, symbolic_zeros=True)
 
 
 def gaussian_image(

@@ -680,6 +680,47 @@ def test_derivative_rule_equals_autodiff_of_the_formula(e):
     close(jax.vmap(jax.jacfwd(jax.jacfwd(new)))(batch), jax.vmap(jax.jacfwd(jax.jacfwd(ref)))(batch), "vmap")
 
 
+
+@pytest.mark.parametrize("e", [(0.3, -0.2), (-0.55, 0.7)])  # quadrature along x / along y
+def test_heat_equation_holds_for_the_quadrature_and_both_routes_agree(e):
+    """The heat equation dP/dC_ij = 1/2 d2P/dc_i dc_j holds for the rendered (quadrature)
+    pixels to rounding, not only for the exact integral (the nodes are fixed); the renderer's
+    two routes for second and higher derivatives (node sums with a fixed centroid, heat
+    equation with a free one) both equal autodiff of the plain formula, to third order."""
+    from numpyro_shapes import render
+
+    cov0 = covariance(jnp.asarray(e), 1.3, 0.6)
+    c0 = jnp.array([5.2, 4.7])
+
+    def plain(x):
+        cov = jnp.stack([jnp.stack([x[0], x[2]]), jnp.stack([x[2], x[1]])])
+        return _reference_square(cov, x[3:], 10, 12)
+
+    x0 = jnp.array([cov0[0, 0], cov0[1, 1], cov0[0, 1], *c0])
+    jac = jax.jit(jax.jacfwd(plain))(x0)  # (10, 10, 5)
+    hc = jax.jit(jax.jacfwd(jax.jacfwd(lambda c: plain(jnp.concatenate([x0[:3], c])))))(c0)  # (10, 10, 2, 2)
+    scale = np.abs(np.asarray(jac)).max()
+    for i, d2 in ((0, 0.5 * hc[..., 0, 0]), (1, 0.5 * hc[..., 1, 1]), (2, hc[..., 0, 1])):
+        np.testing.assert_allclose(jac[..., i], d2, rtol=0, atol=1e-13 * scale)
+
+    def image(fn, th, free_centre):
+        cov = covariance(th[:2], th[2], 0.6)
+        return fn(cov, th[3:5] if free_centre else c0, 10, 12)
+
+    th = jnp.array([*e, 1.3, *c0])
+    for free_centre in (True, False):
+        new = functools.partial(image, render._render_square, free_centre=free_centre)
+        ref = functools.partial(image, _reference_square, free_centre=free_centre)
+        v = jnp.asarray([0.6, -0.3, 0.2, 0.5, 0.4])
+
+        def third(f):  # directional third derivative along v
+            g = lambda t: f(th + t * v)  # noqa: E731
+            return lambda _: jax.jacfwd(jax.jacfwd(jax.jacfwd(g)))(0.0)
+
+        for name, d in (("jacfwd", jax.jacfwd), ("jacfwd^2", lambda f: jax.jacfwd(jax.jacfwd(f))), ("third", third)):
+            a, b = np.asarray(jax.jit(d(new))(th)), np.asarray(jax.jit(d(ref))(th))
+            np.testing.assert_allclose(a, b, rtol=0, atol=1e-13 * np.abs(b).max(), err_msg=f"{name}, free centre {free_centre}")
+
 def test_normal_cdf_from_one_exp_is_exact_to_rounding():
     """The renderer's Phi (a rational function times the exp it shares with phi) against
     scipy's ndtr on a dense grid over the whole line: absolute error <= 6e-16 (ours is 4e-16
