@@ -319,22 +319,37 @@ def _cdf_sums_jvp(primals, tangents):
     return _cdf_sums(c_f, c_p, m, s, edges), _cdf_sums(dc_f, moved, m, s, edges)
 
 
+class _Frame(NamedTuple):
+    """The quadrature frame of a render: ``swap`` (quadrature along x), the marginal variance
+    ``cqq`` and centroid ``cq`` along the quadrature axis, the centroid ``ca`` along the
+    analytic one, the conditional width ``s`` and slope, and Gauss–Legendre nodes ``t`` and
+    weights ``w`` on [0, 1]."""
+
+    swap: jax.Array
+    cqq: jax.Array
+    cq: jax.Array
+    ca: jax.Array
+    s: jax.Array
+    slope: jax.Array
+    t: jax.Array
+    w: jax.Array
+
+
+def _quadrature_frame(cxx, cyy, cxy, cx, cy, order: int) -> _Frame:
+    r"""Quadrature along the wider axis, the other done exactly with erf:
+    $s^2 = \det C / C_{qq}$, slope $= C_{qa}/C_{qq}$."""
+    swap = cxx > cyy  # True: quadrature along x
+    cqq = jnp.where(swap, cxx, cyy)
+    t, w = np.polynomial.legendre.leggauss(order)
+    dtype = jnp.result_type(cqq)
+    return _Frame(swap, cqq, jnp.where(swap, cx, cy), jnp.where(swap, cy, cx), jnp.sqrt((cxx * cyy - cxy**2) / cqq),
+                  cxy / cqq, jnp.asarray(0.5 * (t + 1.0), dtype=dtype), jnp.asarray(0.5 * w, dtype=dtype))
+
+
 def _render_square_direct(cov: jax.Array, center: jax.Array, n: int, order: int, custom_derivatives: bool = True) -> jax.Array:
     """Unit-flux pixel integrals on an ``n x n`` grid of unit pixels, ``[y, x]``; with
     ``custom_derivatives``, differentiated by the node-sum rule of :func:`_cdf_sums` at every order."""
-    cxx, cyy, cxy = cov[0, 0], cov[1, 1], cov[0, 1]
-    # Quadrature along the wider axis; the other is done exactly with erf.
-    swap = cxx > cyy  # True: quadrature along x
-    cqq = jnp.where(swap, cxx, cyy)
-    cq = jnp.where(swap, center[0], center[1])
-    ca = jnp.where(swap, center[1], center[0])
-    det = cxx * cyy - cxy**2
-    s = jnp.sqrt(det / cqq)
-    slope = cxy / cqq
-
-    t, w = np.polynomial.legendre.leggauss(order)
-    t = jnp.asarray(0.5 * (t + 1.0), dtype=cov.dtype)
-    w = jnp.asarray(0.5 * w, dtype=cov.dtype)
+    swap, cqq, cq, ca, s, slope, t, w = _quadrature_frame(cov[0, 0], cov[1, 1], cov[0, 1], center[0], center[1], order)
     edges = jnp.arange(n + 1, dtype=cov.dtype)
     q = jnp.arange(n, dtype=cov.dtype)[:, None] + t[None, :]  # (n, order)
     dens = jnp.exp(-0.5 * (q - cq) ** 2 / cqq) / jnp.sqrt(2.0 * jnp.pi * cqq)
@@ -344,7 +359,6 @@ def _render_square_direct(cov: jax.Array, center: jax.Array, n: int, order: int,
     cum = cdf_sums(dens * w, jnp.zeros((0,) + q.shape, cov.dtype), m, s, edges)  # (n, n + 1)
     p_qa = cum[:, 1:] - cum[:, :-1]
     return jnp.where(swap, p_qa.T, p_qa)
-
 
 
 def _render_square(cov: jax.Array, center: jax.Array, n: int, order: int, custom_derivatives: bool = True) -> jax.Array:
@@ -390,17 +404,8 @@ def _centroid_derivatives(x: jax.Array, n: int, order: int, max_order: int) -> d
     with $\Phi^{(r)}(u) = (-1)^{r-1}\mathrm{He}_{r-1}(u)\,\varphi(u)$. Pixels are differences
     of cum over the edges. The nodes are fixed, so these are exact derivatives of the
     quadrature, not of the integral."""
-    cxx, cyy, cxy, cx, cy = x[0], x[1], x[2], x[3], x[4]
-    swap = cxx > cyy  # as _render_square_direct: quadrature along x
-    cqq = jnp.where(swap, cxx, cyy)
-    cq = jnp.where(swap, cx, cy)
-    ca = jnp.where(swap, cy, cx)
-    s = jnp.sqrt((cxx * cyy - cxy**2) / cqq)
-    slope = cxy / cqq
+    swap, cqq, cq, ca, s, slope, t, w = _quadrature_frame(x[0], x[1], x[2], x[3], x[4], order)
     sq = jnp.sqrt(cqq)
-    t, w = np.polynomial.legendre.leggauss(order)
-    t = jnp.asarray(0.5 * (t + 1.0), x.dtype)
-    w = jnp.asarray(0.5 * w, x.dtype)
     edges = jnp.arange(n + 1, dtype=x.dtype)
     q = t[:, None] + jnp.arange(n, dtype=x.dtype)[None, :]  # (order, n): the node axis first
     z = (q - cq) / sq
