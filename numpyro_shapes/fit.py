@@ -864,9 +864,11 @@ def _runner(model, kwargs, settings: dict, per_gal: bool, method: str = "robust"
 
 
 def _spec_of(model, kwargs, image, noise_sigma, key) -> FitSpec:
-    sites = _latent_sites(model, kwargs, image, noise_sigma, key)
-    names = tuple(sorted(sites))
-    return FitSpec(model=model, model_kwargs=dict(kwargs), names=names, shapes=tuple(tuple(jnp.shape(sites[k]["value"])) for k in names))
+    """Names and shapes of the latent sites, from an abstract trace (no computation, no compilation)."""
+    values = jax.eval_shape(lambda img, sig: {k: v["value"] for k, v in _latent_sites(model, kwargs, img, sig, key).items()},
+                            image, noise_sigma)
+    names = tuple(sorted(values))
+    return FitSpec(model=model, model_kwargs=dict(kwargs), names=names, shapes=tuple(tuple(values[k].shape) for k in names))
 
 
 def fit_map(
@@ -1176,9 +1178,9 @@ def _check_fixed_scale(model, kwargs, image, noise_sigma, key) -> None:
     and a scalar ``handlers.scale`` (if any) on the image site, which it folds into its pixel
     weights.
 
-    The check traces and differentiates the model once, eagerly (~0.2 s for ``galaxy_model``);
-    its answer is cached per model, arguments and stamp shape, so repeated calls (chunks, S/N
-    points) pay it once."""
+    The check traces and differentiates the model once, in one small compiled probe (~0.3 s
+    for ``galaxy_model``; run op by op it took 4.5 s at the first call); its answer is cached
+    per model, arguments and stamp shape, so repeated calls (chunks, S/N points) pay it once."""
     ck = (id(model), _freeze(kwargs), tuple(jnp.shape(image)), tuple(jnp.shape(noise_sigma)))
     if ck not in _FIXED_SCALE:
         if len(_FIXED_SCALE) >= _MAX_RUNNERS:
@@ -1189,19 +1191,29 @@ def _check_fixed_scale(model, kwargs, image, noise_sigma, key) -> None:
 
 
 def _fast_path_refusal(model, kwargs, image, noise_sigma, key) -> str | None:
-    """Why ``method="fast"`` cannot fit this model (``None`` if it can)."""
-    sites = _latent_sites(model, kwargs, image, noise_sigma, key)
-    theta0 = {k: v["value"] for k, v in sites.items()}
-    flat0, unravel = ravel_pytree(theta0)
-    tr = gaussian_observation(model, theta0, "image", image=image, noise_sigma=noise_sigma, **kwargs)[3]
-    lik_scale = tr["image"].get("scale")
-    if lik_scale is not None and jnp.ndim(lik_scale) != 0:
-        return (f"method='fast' needs a scalar handlers.scale on the observation site 'image', got shape {jnp.shape(lik_scale)}; "
+    """Why ``method="fast"`` cannot fit this model (``None`` if it can).
+
+    One small compiled probe (traced once, run once) rather than the same work op by op: the
+    model run eagerly under ``jacfwd`` dispatches (and compiles) a few hundred single
+    primitives, several seconds at the first call."""
+    info: dict = {}
+
+    def probe(image, noise_sigma):
+        sites = _latent_sites(model, kwargs, image, noise_sigma, key)
+        flat0, unravel = ravel_pytree({k: v["value"] for k, v in sites.items()})
+        tr = gaussian_observation(model, unravel(flat0), "image", image=image, noise_sigma=noise_sigma, **kwargs)[3]
+        lik_scale = tr["image"].get("scale")
+        info["scale_shape"] = None if lik_scale is None else tuple(jnp.shape(lik_scale))
+
+        def scale(tf):
+            return gaussian_observation(model, unravel(tf), "image", image=image, noise_sigma=noise_sigma, **kwargs)[1]
+
+        return jnp.any(jax.jacfwd(scale)(flat0) != 0)
+
+    sigma_moves = bool(jax.jit(probe)(image, noise_sigma))
+    if info["scale_shape"] not in (None, ()):
+        return (f"method='fast' needs a scalar handlers.scale on the observation site 'image', got shape {info['scale_shape']}; "
                 "weight pixels with a noise_sigma map or a mask, or use method='robust'")
-
-    def scale(tf):
-        return gaussian_observation(model, unravel(tf), "image", image=image, noise_sigma=noise_sigma, **kwargs)[1]
-
-    if np.any(np.asarray(jax.jacfwd(scale)(flat0)) != 0):
+    if sigma_moves:
         return "method='fast' needs the observation site's sigma to be fixed (it depends on a latent site); use method='robust'"
     return None
