@@ -35,16 +35,33 @@ def pytest_configure(config):
         jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
 
 
+#: LLVM optimisation level of the test run's XLA:CPU compilations (``XLA_FLAGS``), unless
+#: ``NUMPYRO_SHAPES_TEST_OPT_LEVEL`` says otherwise (e.g. ``2``, XLA's default).
+TEST_OPT_LEVEL = os.environ.get("NUMPYRO_SHAPES_TEST_OPT_LEVEL", "0")
+
+
 def _cpu_options_everywhere() -> None:
     """The package compiles its own programs with ``numpyro_shapes._xla.CPU_COMPILER_OPTIONS``
     (faster to compile and to run here); NumPyro's own jitted functions (``MCMC`` in the
     hierarchical and model tests) get the same options through ``XLA_FLAGS``, set by the
-    controller before any worker (or subprocess) starts, only where this jaxlib accepts them."""
+    controller before any worker (or subprocess) starts, only where this jaxlib accepts them.
+
+    The test run also lowers XLA's LLVM backend optimisation level to ``TEST_OPT_LEVEL`` (0):
+    most tests fit a few dozen stamps once, so their time is compilation, and a fast-path fit
+    program compiles about 2.7x faster at level 0 while running about 3x slower (measured on
+    the project's 2-core machine: 4.8 s -> 1.8 s to compile, 0.35 s -> 1.1 s for 2048 stamps).
+    XLA compiles without fast-math at every level, so results agree with the default level's to
+    rounding (fits of 64 stamps, 2 and 6 free: modes and Hessians within 3e-15 of their largest
+    entries), far inside every tolerance here; benchmarks, examples run by hand and users keep
+    XLA's default.
+    """
     from numpyro_shapes import _xla
 
     opts = _xla.compiler_options()
     flags = os.environ.get("XLA_FLAGS", "")
     extra = [f"--{k}={str(v).lower()}" for k, v in opts if f"--{k}=" not in flags]
+    if TEST_OPT_LEVEL and "--xla_backend_optimization_level=" not in flags:
+        extra.append(f"--xla_backend_optimization_level={int(TEST_OPT_LEVEL)}")
     if extra:
         os.environ["XLA_FLAGS"] = " ".join([flags] + extra).strip()
 
