@@ -36,7 +36,7 @@ def pytest_configure(config):
 
 
 #: LLVM optimisation level of the test run's XLA:CPU compilations (``XLA_FLAGS``), unless
-#: ``NUMPYRO_SHAPES_TEST_OPT_LEVEL`` says otherwise (e.g. ``2``, XLA's default).
+#: ``NUMPYRO_SHAPES_TEST_OPT_LEVEL`` says otherwise (e.g. ``3``, XLA's default).
 TEST_OPT_LEVEL = os.environ.get("NUMPYRO_SHAPES_TEST_OPT_LEVEL", "0")
 
 
@@ -50,6 +50,8 @@ def _cpu_options_everywhere() -> None:
     most tests fit a few dozen stamps once, so their time is compilation, and a fast-path fit
     program compiles about 2.7x faster at level 0 while running about 3x slower (measured on
     the project's 2-core machine: 4.8 s -> 1.8 s to compile, 0.35 s -> 1.1 s for 2048 stamps).
+    The whole default run, same code, one run after the other: 1110 s at XLA's default level
+    (3), 817 s at 0.
     XLA compiles without fast-math at every level, so results agree with the default level's to
     rounding (fits of 64 stamps, 2 and 6 free: modes and Hessians within 3e-15 of their largest
     entries), far inside every tolerance here; benchmarks, examples run by hand and users keep
