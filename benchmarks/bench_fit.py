@@ -2,9 +2,9 @@
 
 Paper setup (10x10, r = 1.2, I0 = 1, e = (0.3, 0)) at S/N 20. Times, after compilation:
   * galsim.hsm.FindAdaptiveMom on every stamp (the peer, same run, same machine);
-  * fit_map method="fast" and "robust": 2 free parameters (e), MLE and MAP (and the fast MAP
-    with coarse Gauss-Newton steps, coarse_kwargs={"quad_order": 4}); 6 free parameters (e,
-    size, flux, centroid), MAP;
+  * fit_map method="fast" and "robust": 2 free parameters (e), MLE and MAP (the fast fits with
+    fit_map's default coarse Gauss-Newton steps, galaxy_model.coarse_kwargs, and the fast MAP
+    also without them, coarse_kwargs=None); 6 free parameters (e, size, flux, centroid), MAP;
   * bias.correct (first order) on the 2-free MAP fits, alone and fit + correction, and the two
     in one pass (bias.fit_and_correct);
   * optionally (--stream N) N stamps simulated and fitted chunk by chunk, printing the
@@ -153,8 +153,8 @@ def main(argv=None) -> dict:
         cases.update({
             "fast 2-free MLE": dict(flux=flux, method="fast"),
             "fast 2-free MAP": dict(flux=flux, prior=ns.EllipticityPrior(0.3), method="fast"),
-            "fast 2-free MAP, coarse GN": dict(flux=flux, prior=ns.EllipticityPrior(0.3), method="fast",
-                                               coarse_kwargs={"quad_order": 4}),
+            "fast 2-free MAP, no coarse GN": dict(flux=flux, prior=ns.EllipticityPrior(0.3), method="fast",
+                                                  coarse_kwargs=None),
             "fast 6-free MAP": dict(six, method="fast"),
         })
     if args.cases in ("all", "robust"):
@@ -188,21 +188,24 @@ def main(argv=None) -> dict:
         print(f"{'correct(order=1)':28s}: {rate_c:10.1f} gal/s   (first call incl. compile {t_first:.1f} s)")
         print(f"{name + ' + correct':28s}: {rate_fc:10.1f} gal/s   ratio to hsm {ratio_fit * t_fit / (t_fit + t_corr):7.4f}")
         out["correct"] = {"rate": rate_c, "fit_plus_correct_rate": rate_fc, "ratio": ratio_fit * t_fit / (t_fit + t_corr)}
-        # the same fit and correction in one pass (the terms from the fit's own derivatives)
-        kw = dict(cases[name], batch_size=args.batch_size, noise_sigma=sigma)
-        fused_out = []
+        # the same fit and correction in one pass (the terms from the fit's own derivatives);
+        # also without the coarse Gauss-Newton steps where that case was timed
+        for fused_name in [name] + [k for k in cases if "no coarse" in k]:
+            kw = dict(cases[fused_name], batch_size=args.batch_size, noise_sigma=sigma)
+            fused_out = []
 
-        def fused_run():
-            fused_out.append(ns.bias.fit_and_correct(ns.galaxy_model, images, **kw)[1])
-            jax.block_until_ready(fused_out[-1].estimate)
+            def fused_run():
+                fused_out.append(ns.bias.fit_and_correct(ns.galaxy_model, images, **kw)[1])
+                jax.block_until_ready(fused_out[-1].estimate)
 
-        fused_run()  # compile
-        ratio_f, t_fused, _ = _paired(fused_run, images, args.reps)
-        rate_f = args.n / t_fused
-        same = float(np.nanmax(np.abs(np.asarray(fused_out[-1].estimate) - np.asarray(ns.bias.correct(res).estimate))))
-        print(f"{name + ', fit_and_correct':28s}: {rate_f:10.1f} gal/s   ratio to hsm {ratio_f:7.4f}   "
-              f"max |difference| from fit + correct {same:.1e}")
-        out["fit_and_correct"] = {"rate": rate_f, "ratio": ratio_f, "max_abs_difference": same}
+            fused_run()  # compile
+            ratio_f, t_fused, _ = _paired(fused_run, images, args.reps)
+            rate_f = args.n / t_fused
+            same = float(np.nanmax(np.abs(np.asarray(fused_out[-1].estimate) - np.asarray(ns.bias.correct(res).estimate))))
+            print(f"{fused_name + ', fit_and_correct':28s}: {rate_f:10.1f} gal/s   ratio to hsm {ratio_f:7.4f}   "
+                  f"max |difference| from fit + correct {same:.1e}", flush=True)
+            out["fit_and_correct" if fused_name == name else f"fit_and_correct ({fused_name})"] = {
+                "rate": rate_f, "ratio": ratio_f, "max_abs_difference": same}
     if args.cases in ("all", "fast"):
         # the cost of the second-order transform (1-D fits, as in the paper)
         one_d = dict(flux=flux, free="e1", prior=ns.EllipticityPrior1D(0.3), method="fast")

@@ -893,7 +893,7 @@ def fit_map(
     exact_steps: int = 3,
     quick: tuple[int, int] | str | None = "auto",
     fallback: bool = True,
-    coarse_kwargs: dict | None = None,
+    coarse_kwargs: dict | str | None = "auto",
     **model_kwargs: Any,
 ) -> MapFit:
     r"""Mode of the posterior (or likelihood) of ``model`` for one stamp or a batch.
@@ -946,7 +946,10 @@ def fit_map(
             in the Gauss–Newton steps only, for a cheaper model far from the mode (e.g.
             ``{"quad_order": 4}`` for :func:`~numpyro_shapes.models.galaxy_model`). The
             exact-Hessian steps and the diagnosis use the model as given, so the mode, its
-            Hessian and its status are the model's own.
+            Hessian and its status are the model's own. ``"auto"`` (default): the model's own
+            ``coarse_kwargs`` attribute (``galaxy_model`` has ``{"quad_order": 4}``), unless
+            ``model_kwargs`` sets any of those arguments itself, ``method`` is not ``"fast"``
+            or ``exact_steps`` is 0; ``None``: no coarse steps.
         **model_kwargs: fixed arguments of ``model`` (``flux=``, ``prior=``, ``free=``, ...).
 
     Returns:
@@ -982,6 +985,8 @@ def _fit_map(at_mode, model, images, noise_sigma, model_kwargs, *, radii, n_angl
     require_x64("fit_map")
     if method not in ("robust", "fast"):
         raise ShapesValueError(f"method must be 'robust' or 'fast', got {method!r}")
+    if isinstance(coarse_kwargs, str):
+        coarse_kwargs = _auto_coarse(coarse_kwargs, model, model_kwargs, method, exact_steps)
     if coarse_kwargs and method != "fast":
         raise ShapesValueError("coarse_kwargs applies to method='fast' only")
     if iterations is not None and (int(iterations) < 1 or not 0 <= int(exact_steps) <= int(iterations)):
@@ -1065,6 +1070,20 @@ def _fit_map(at_mode, model, images, noise_sigma, model_kwargs, *, radii, n_angl
     theta, flat, lp, gn, dec, h, nit, best, status = out
     noise_out = sig if per_gal else jnp.broadcast_to(sig, (n,) + sig.shape)
     return MapFit(theta, flat, lp, gn, dec, h, nit, best, status, noise_out, spec), extra, fast_rows
+
+
+def _auto_coarse(spec: str, model: Callable, model_kwargs: dict, method: str, exact_steps: Any) -> dict | None:
+    """``coarse_kwargs="auto"``: the model's ``coarse_kwargs`` attribute where it applies, else ``None``."""
+    if spec != "auto":
+        raise ShapesValueError(f"coarse_kwargs must be 'auto', None or a dict of model arguments, got {spec!r}")
+    own = dict(getattr(model, "coarse_kwargs", None) or {})
+    try:
+        exact = int(exact_steps)
+    except (TypeError, ValueError):
+        return None  # the caller's checks report a bad exact_steps
+    if not own or method != "fast" or exact < 1 or any(k in model_kwargs for k in own):
+        return None
+    return own
 
 
 def _quick_schedule(quick, few: bool, iterations: int, exact_steps: int) -> tuple[int, int] | None:
@@ -1210,7 +1229,7 @@ def _fast_path_refusal(model, kwargs, image, noise_sigma, key) -> str | None:
 
         return jnp.any(jax.jacfwd(scale)(flat0) != 0)
 
-    sigma_moves = bool(jax.jit(probe)(image, noise_sigma))
+    sigma_moves = bool(jit(probe)(image, noise_sigma))
     if info["scale_shape"] not in (None, ()):
         return (f"method='fast' needs a scalar handlers.scale on the observation site 'image', got shape {info['scale_shape']}; "
                 "weight pixels with a noise_sigma map or a mask, or use method='robust'")

@@ -223,6 +223,12 @@ def galaxy_model(
     numpyro.sample("image", noise.to_event(2), obs=image)
 
 
+#: The cheaper model ``fit_map(method="fast")`` uses in its Gauss–Newton steps by default
+#: (``coarse_kwargs="auto"``): 4 Gauss–Legendre nodes per pixel. The exact-Hessian steps and the
+#: diagnosis render with the model as given, so the mode is the model's own (``docs/api/fit.md``).
+galaxy_model.coarse_kwargs = {"quad_order": 4}
+
+
 def _stamp_shape(image, noise_sigma, shape) -> tuple[int, int]:
     if image is not None:
         s = check_image("image", image)

@@ -52,6 +52,7 @@ import numpy as np
 from jax.custom_derivatives import SymbolicZero
 from jax.scipy.special import erfc
 
+from ._xla import jit
 from .errors import (
     ShapesShapeError,
     ShapesValueError,
@@ -346,7 +347,7 @@ def _quadrature_frame(cxx, cyy, cxy, cx, cy, order: int) -> _Frame:
                   cxy / cqq, jnp.asarray(0.5 * (t + 1.0), dtype=dtype), jnp.asarray(0.5 * w, dtype=dtype))
 
 
-@functools.partial(jax.jit, static_argnums=(2, 3, 4))
+@jit(static_argnums=(2, 3, 4))
 def _render_square_direct(cov: jax.Array, center: jax.Array, n: int, order: int, custom_derivatives: bool = True) -> jax.Array:
     """Unit-flux pixel integrals on an ``n x n`` grid of unit pixels, ``[y, x]``; with
     ``custom_derivatives``, differentiated by the node-sum rule of :func:`_cdf_sums` at every order."""

@@ -441,15 +441,15 @@ def test_fast_path_fallback_refits_the_failures_with_the_robust_path():
 
 
 def test_coarse_gauss_newton_steps_give_the_models_own_mode():
-    """coarse_kwargs={"quad_order": 4}: cheaper renders in the Gauss-Newton steps only; the mode,
-    log density, Hessian and status are the full model's (the exact steps and the diagnosis use
-    it), equal to the plain fast fit's where both converge."""
+    """coarse_kwargs={"quad_order": 4} (galaxy_model's default, "auto"): cheaper renders in the
+    Gauss-Newton steps only; the mode, log density, Hessian and status are the full model's (the
+    exact steps and the diagnosis use it), equal to the plain fast fit's where both converge."""
     n = 64
     k1, k2 = jax.random.split(jax.random.PRNGKey(2024))
     st = sims.noisy_stamps(k2, sims.population(k1, n, 0.3), snr=20.0, flux=FLUX)
     kw = dict(noise_sigma=st.noise_sigma, flux=FLUX, prior=EllipticityPrior(0.3), method="fast", fallback=False, batch_size=64)
-    plain = fit_map(galaxy_model, st.image, **kw)
-    coarse = fit_map(galaxy_model, st.image, coarse_kwargs={"quad_order": 4}, **kw)
+    plain = fit_map(galaxy_model, st.image, coarse_kwargs=None, **kw)
+    coarse = fit_map(galaxy_model, st.image, **kw)  # "auto": galaxy_model.coarse_kwargs
     both = np.asarray(plain.converged & coarse.converged)
     assert both.sum() >= n - 2, (plain.status_counts(), coarse.status_counts())
     np.testing.assert_allclose(np.asarray(coarse.flat)[both], np.asarray(plain.flat)[both], atol=1e-9)
@@ -470,6 +470,23 @@ def test_coarse_gauss_newton_steps_give_the_models_own_mode():
 def _latent_scale(image=None, noise_sigma=1.0):
     s = numpyro.sample("s", dist.LogNormal(0.0, 1.0))
     numpyro.sample("image", dist.Normal(0.0, s * noise_sigma).expand(jnp.shape(image)).to_event(2), obs=image)
+
+
+def test_coarse_kwargs_auto_takes_the_models_own_where_it_applies():
+    from numpyro_shapes.fit import _auto_coarse
+
+    assert galaxy_model.coarse_kwargs == {"quad_order": 4}
+    assert _auto_coarse("auto", galaxy_model, {"flux": FLUX}, "fast", 3) == {"quad_order": 4}
+    assert _auto_coarse("auto", galaxy_model, {"flux": FLUX}, "fast", 1) == {"quad_order": 4}
+    # the caller's own quad_order, the robust path, no exact steps, a model without one: none
+    assert _auto_coarse("auto", galaxy_model, {"flux": FLUX, "quad_order": 8}, "fast", 3) is None
+    assert _auto_coarse("auto", galaxy_model, {"flux": FLUX}, "robust", 3) is None
+    assert _auto_coarse("auto", galaxy_model, {"flux": FLUX}, "fast", 0) is None
+    assert _auto_coarse("auto", _latent_scale, {}, "fast", 3) is None
+    with pytest.raises(ShapesValueError, match="coarse_kwargs must be 'auto', None or a dict"):
+        _auto_coarse("coarse", galaxy_model, {}, "fast", 3)
+    with pytest.raises(ShapesValueError, match="coarse_kwargs must be"):
+        fit_map(galaxy_model, jnp.zeros((10, 10)), noise_sigma=1.0, flux=FLUX, method="fast", coarse_kwargs="yes")
 
 
 def test_fast_path_rejects_what_it_cannot_fit(key):

@@ -107,10 +107,10 @@ PREDICTION_STEP = 1e-4
 #: Modes that refit fast-path failures with ``method="robust"`` (one extra compile per
 #: estimator, 15-35 s on 2 shared cores, for a few stamps at ν ≲ 15; ``tiny``/``quick`` flag them instead).
 ROBUST_FALLBACK_MODES = ("full",)
-#: Extra options of the fast fits (``fit_map(method="fast", ...)``). Empty: coarse
-#: Gauss–Newton steps (``coarse_kwargs={"quad_order": 4}``) sent 1–36 of 6400–25600 stamps per
-#: S/N point to the robust fallback at ν = 20–40 (0 without), more at higher S/N, and cost more
-#: than they saved (docs/api/fit.md).
+#: Extra options of the fast fits (``fit_map(method="fast", ...)``). Empty: ``fit_map``'s
+#: defaults, which since 2026-12-21 include coarse Gauss–Newton steps for ``galaxy_model``
+#: (``coarse_kwargs="auto"``: ``{"quad_order": 4}``); on 8192 ring stamps at ν = 30, 40 and 80
+#: they left 0 unconverged, as the plain steps did (docs/api/fit.md).
 FAST_OPTIONS: dict = {}
 #: Stamps per robust-fallback chunk (padded).
 ROBUST_CHUNK = 32
