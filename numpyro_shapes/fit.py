@@ -606,10 +606,15 @@ def _fit_one_fast(image, noise_sigma, *, model, kwargs, key, iterations, tol, bo
     grows tenfold. Fixed length (``lax.scan``): no data-dependent loops under ``vmap``.
 
     ``coarse`` (``(name, value)`` pairs) overrides model arguments in the Gauss–Newton steps
-    only (e.g. a lower quadrature order of the renderer): $\mu$ there is a cheaper
-    approximation, $f$ is re-evaluated with the model as given before the exact steps, and the
-    exact steps and the diagnosis use the model as given, so the mode they converge to, its
-    Hessian and its status are those of the model itself.
+    (e.g. a lower quadrature order of the renderer): $\mu$ there is a cheaper approximation
+    $\tilde\mu$, and $f$ is re-evaluated with the model as given before the exact steps. The
+    exact steps then take $f$, $\nabla f$ and $J^\top W J$ from the model as given and only the
+    residual curvature $\sum_p w_p r_p\,\partial^2\tilde\mu_p$ from the cheaper model (its
+    nested ``jacfwd`` is the expensive part). A step with an exact gradient and a curvature
+    good to the approximation's relative error $\epsilon$ still converges to the zero of the
+    exact gradient, at rate $\epsilon$ per step instead of quadratically, which from a
+    Gauss–Newton end point is as fast in practice. The diagnosis uses the model as given
+    throughout, so the mode, its Hessian and its status are those of the model itself.
 
     Without ``coarse``, the first step's linearisation is done at both starts and the better
     start is the one with the lower $f$ there (the same choice as comparing $f$ alone, without
@@ -660,14 +665,18 @@ def _fit_one_fast(image, noise_sigma, *, model, kwargs, key, iterations, tol, bo
                  for k, v in tr.items() if v["type"] == "sample" and k != "image"]
         return sum(parts) if parts else jnp.zeros(())
 
-    def terms(mean_fn, lp_fn, z, exact: bool, derivs: bool = False):
+    def terms(mean_fn, lp_fn, z, exact: bool, derivs: bool = False, curv_fn=None):
         """f, ∇f and curvature at z for mean μ(z) and log prior lp(z) (any parametrisation);
-        with ``derivs``, also (∂μ, ∂²μ)."""
+        with ``derivs``, also (∂μ, ∂²μ). With ``curv_fn`` (and ``exact``), ∂²μ in the
+        residual curvature is that of the mean ``curv_fn`` (a cheaper approximation)."""
         def mu_aux(t):
             m = mean_fn(t)
             return m, m
 
-        if exact:
+        if exact and curv_fn is not None:
+            jac, m = jax.jacfwd(mu_aux, has_aux=True)(z)
+            hmu = jax.jacfwd(jax.jacfwd(curv_fn))(z)
+        elif exact:
             def jac_aux(t):
                 jac, m = jax.jacfwd(mu_aux, has_aux=True)(t)
                 return jac, (jac, m)
@@ -709,9 +718,10 @@ def _fit_one_fast(image, noise_sigma, *, model, kwargs, key, iterations, tol, bo
 
     def make_step(exact: bool):
         mean_fn = mean_x if exact else mean_gn
+        curv_fn = mean_gn if (exact and coarse) else None  # the residual curvature from the cheaper model
 
         def step(carry, _):
-            return propose(*judge(carry, *terms(mean_fn, lp_x, carry[5], exact))), None
+            return propose(*judge(carry, *terms(mean_fn, lp_x, carry[5], exact, curv_fn=curv_fn))), None
         return step
 
     n_gn = max(iterations - exact_steps, 0)
@@ -943,10 +953,12 @@ def fit_map(
         fallback: with ``method="fast"``, refit every galaxy that did not converge with
             ``method="robust"`` (so the flags are the robust path's).
         coarse_kwargs: with ``method="fast"``, model arguments that override ``model_kwargs``
-            in the Gauss–Newton steps only, for a cheaper model far from the mode (e.g.
-            ``{"quad_order": 4}`` for :func:`~numpyro_shapes.models.galaxy_model`). The
-            exact-Hessian steps and the diagnosis use the model as given, so the mode, its
-            Hessian and its status are the model's own. ``"auto"`` (default): the model's own
+            in the Gauss–Newton steps, for a cheaper model far from the mode (e.g.
+            ``{"quad_order": 4}`` for :func:`~numpyro_shapes.models.galaxy_model`), and in
+            the residual-curvature term $\sum_p w_p r_p\,\partial^2\mu_p$ of the exact
+            steps (their objective, gradient and Gauss–Newton term are the model's as given).
+            The diagnosis uses the model as given, so the mode, its Hessian and its status
+            are the model's own. ``"auto"`` (default): the model's own
             ``coarse_kwargs`` attribute (``galaxy_model`` has ``{"quad_order": 4}``), unless
             ``model_kwargs`` sets any of those arguments itself, ``method`` is not ``"fast"``
             or ``exact_steps`` is 0; ``None``: no coarse steps.

@@ -455,18 +455,19 @@ def _heat_partials_jvp(n, order, k, primals, tangents):
 
 
 @functools.partial(jax.custom_jvp, nondiff_argnums=(1, 2))
-def _heat_first_and_second(x: jax.Array, n: int, order: int) -> tuple[jax.Array, jax.Array]:
-    """First and second partials in $x$ from one set of node sums (centroid orders <= 4)."""
+def _heat_to_second(x: jax.Array, n: int, order: int) -> tuple[jax.Array, jax.Array, jax.Array]:
+    """The render and its first and second partials in $x$ from one set of node sums
+    (centroid orders <= 4; the render is the order-0 sum)."""
     d_c = _centroid_derivatives(x, n, order, 4)
-    return _input_tensor(d_c, 1, n), _input_tensor(d_c, 2, n)
+    return d_c[0, 0], _input_tensor(d_c, 1, n), _input_tensor(d_c, 2, n)
 
 
-@_heat_first_and_second.defjvp
-def _heat_first_and_second_jvp(n, order, primals, tangents):
+@_heat_to_second.defjvp
+def _heat_to_second_jvp(n, order, primals, tangents):
     (x,), (dx,) = primals, tangents
-    t1, t2 = _heat_first_and_second(x, n, order)
+    p, t1, t2 = _heat_to_second(x, n, order)
     t3 = _heat_partials(x, n, order, 3)
-    return (t1, t2), (jnp.tensordot(dx, t2, axes=(0, 0)), jnp.tensordot(dx, t3, axes=(0, 0)))
+    return (p, t1, t2), tuple(jnp.tensordot(dx, t, axes=(0, 0)) for t in (t1, t2, t3))
 
 
 def _inputs(cov: jax.Array, center: jax.Array) -> jax.Array:
@@ -480,20 +481,26 @@ def _render_of_inputs(x: jax.Array, n: int, order: int) -> jax.Array:
 
 @functools.partial(jax.custom_jvp, nondiff_argnums=(2, 3))
 def _render_and_tangent(x: jax.Array, dx: jax.Array, n: int, order: int) -> tuple[jax.Array, jax.Array]:
-    r"""$(P(x), \partial_x P\cdot dx)$ by the node-sum rule; differentiated once more,
-    $d(\partial_x P\cdot dx) = \partial_x^2 P[dx, x_t] + \partial_x P\cdot dx_t$ from the heat
-    equation (:func:`_heat_first_and_second`)."""
+    r"""$(P(x), \partial_x P\cdot dx)$ by the node-sum rule; differentiated once more, all of
+    $P$, $\partial_x P\cdot dx$ and their tangents
+    $\partial_x P\cdot x_t$, $\partial_x^2 P[dx, x_t] + \partial_x P\cdot dx_t$ come from
+    the heat equation's one set of node sums (:func:`_heat_to_second`)."""
     return jax.jvp(lambda y: _render_of_inputs(y, n, order), (x,), (dx,))
 
 
 @_render_and_tangent.defjvp
 def _render_and_tangent_jvp(n, order, primals, tangents):
     (x, dx), (xt, dxt) = primals, tangents
-    t1, t2 = _heat_first_and_second(x, n, order)
-    return _render_and_tangent(x, dx, n, order), (
-        jnp.tensordot(xt, t1, axes=(0, 0)),
-        jnp.einsum("a,b,abij->ij", dx, xt, t2) + jnp.tensordot(dxt, t1, axes=(0, 0)),
-    )
+    p, t1, t2 = _heat_to_second(x, n, order)
+
+    def d1(v):  # first partials along v
+        return jnp.tensordot(v, t1, axes=(0, 0))
+
+    # d2P[dx, xt] contracted one input at a time: under the nested vmaps of jacfwd(jacfwd)
+    # dx carries the inner tangents and xt the outer, so this is 5k + 5k^2 products per
+    # pixel, where one einsum over the pair (a, b) forms their 25 k^2 outer products first
+    d2 = jnp.tensordot(xt, jnp.tensordot(dx, t2, axes=(0, 0)), axes=(0, 0))
+    return (p, d1(dx)), (d1(xt), d2 + d1(dxt))
 
 
 @functools.partial(jax.custom_jvp, nondiff_argnums=(2, 3))
