@@ -124,7 +124,8 @@ def main(argv=None) -> dict:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--n", type=int, default=10000, help="stamps (default 10000)")
     ap.add_argument("--snr", type=float, default=20.0)
-    ap.add_argument("--batch-size", type=int, default=512)
+    ap.add_argument("--batch-size", type=lambda v: v if v == "auto" else int(v), default="auto",
+                    help="fit_map's batch_size: 'auto' (default, its own choice) or galaxies per compiled chunk")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--cases", default="all", choices=["all", "fast", "robust"], help="which fit methods to time")
     ap.add_argument("--reps", type=int, default=3, help="timed calls per case, each paired with an hsm run (default 3)")
@@ -219,10 +220,11 @@ def main(argv=None) -> dict:
                   f"({1e6 * dt / args.n:.1f} us/galaxy)", flush=True)
             out[f"correct_1d_order{order}"] = {"rate": args.n / dt, "us_per_galaxy": 1e6 * dt / args.n}
     if args.stream:
-        print(f"streaming {args.stream} stamps in chunks of {args.batch_size} (method='fast', 2-free MLE):")
-        _stream(args.stream, args.batch_size, args.snr, flux, args.seed)
+        chunk = 512 if args.batch_size == "auto" else args.batch_size
+        print(f"streaming {args.stream} stamps in chunks of {chunk} (method='fast', 2-free MLE):")
+        _stream(args.stream, chunk, args.snr, flux, args.seed)
     rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
-    print(f"peak RSS {rss:.0f} MiB (chunks of {args.batch_size}: memory does not grow with --n beyond the stamps)")
+    print(f"peak RSS {rss:.0f} MiB (batch_size {args.batch_size}: memory does not grow with --n beyond the stamps)")
     out["peak_rss_mib"] = rss
     return out
 

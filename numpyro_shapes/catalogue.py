@@ -108,7 +108,9 @@ class CatalogueConfig(NamedTuple):
         flux: fixed total flux $S_T$ instead of ``peak``, or ``None``.
         method: :func:`~numpyro_shapes.fit.fit_map` method, ``"fast"`` (with the robust
             fallback for every fit that did not converge) or ``"robust"``.
-        chunk_size: rows per chunk (and the compiled batch length).
+        chunk_size: rows per chunk. The compiled batch length is ``fit_map``'s
+            ``batch_size="auto"`` (:func:`~numpyro_shapes.fit.auto_batch_size` of the free
+            parameters and the stamp shape), so it too is fixed by the configuration.
         seed: seed of the one PRNG key used for every chunk (median initialisation).
     """
 
@@ -760,7 +762,8 @@ def fit_chunk(source: StampSource, config: CatalogueConfig, start: int, stop: in
     """Fit rows ``[start, stop)`` of ``source``: the output columns, ``{name: (m,) array}``.
 
     A pure function of those rows and ``config`` (one fixed PRNG key, the compiled batch
-    length ``config.chunk_size``): the same rows give the same bits in any process. A stamp
+    length :func:`~numpyro_shapes.fit.auto_batch_size` of the free parameters and the stamp
+    shape): the same rows give the same bits in any process. A stamp
     with any non-finite pixel is not fitted: its row gets status ``NON_FINITE``, NaN estimates
     and ``valid = False`` (it is replaced by another stamp of the chunk inside the compiled
     batch, so the batch shape, and hence every other row, is unchanged).
@@ -797,7 +800,7 @@ def fit_chunk(source: StampSource, config: CatalogueConfig, start: int, stop: in
     for est in config.estimators:
         p = est
         if finite.any():
-            fit = fit_map(galaxy_model, images, noise_sigma=sigma, method=config.method, batch_size=config.chunk_size,
+            fit = fit_map(galaxy_model, images, noise_sigma=sigma, method=config.method, batch_size="auto",
                           key=key, nan_policy="flag", **_model_kwargs(config, est))
             cor = correct(fit, order=1)
             names = fit.spec.flat_names

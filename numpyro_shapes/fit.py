@@ -63,6 +63,7 @@ __all__ = [
     "Moments",
     "ELLIPTICITY_SITES",
     "gaussian_observation",
+    "auto_batch_size",
 ]
 
 #: Latent site names treated as ellipticity (get extra starts and the boundary check).
@@ -895,7 +896,7 @@ def fit_map(
     tol: float = 1e-16,
     boundary: float = 1e-3,
     edge_radii: tuple[float, ...] = (0.99, 0.995, 0.999),
-    batch_size: int = 512,
+    batch_size: int | str = "auto",
     key: jax.Array | None = None,
     nan_policy: str = "raise",
     method: str = "robust",
@@ -927,9 +928,11 @@ def fit_map(
         edge_radii: ellipticity moduli probed (16 angles each) after the fit: if the density
             there beats the mode found, the supremum is at the edge and the galaxy is flagged
             ``ON_BOUNDARY`` (``()`` switches the probe off).
-        batch_size: galaxies per compiled chunk (bounds memory for large catalogues). Chunks run
-            on two threads; 256-512 is the fastest on the 2-core CPU (the derivative arrays of a
-            chunk stay in cache): 4096 was about 10% slower than 256 for ``method="fast"`` (``docs/api/fit.md``).
+        batch_size: galaxies per compiled chunk (bounds memory for large catalogues), or
+            ``"auto"`` (default): :func:`auto_batch_size` of the number of free parameters and
+            pixels, 512 for the paper's 2-free 10 x 10 stamps and 128 with 6 free. Chunks run
+            on two threads; the fastest chunk is the one whose derivative arrays (their size
+            grows with free parameters x pixels) stay in cache (``docs/api/fit.md``).
         key: PRNG key for the median initialisation of non-ellipticity sites.
         nan_policy: ``"raise"`` (default) rejects NaN/inf pixels with a typed error;
             ``"flag"`` fits every stamp and flags those galaxies ``NON_FINITE``, leaving the
@@ -1027,12 +1030,19 @@ def _fit_map(at_mode, model, images, noise_sigma, model_kwargs, *, radii, n_angl
     except ValueError:
         raise ShapesShapeError(f"noise_sigma of shape {jnp.shape(noise_sigma)} does not broadcast to images {(n, ny, nx)}") from None
     per_gal = sig.ndim == 3
-    if int(batch_size) < 1:
-        raise ShapesValueError(f"batch_size must be >= 1, got {batch_size!r}")
+    if not (isinstance(batch_size, str) and batch_size == "auto"):
+        try:
+            ok = int(batch_size) == batch_size and int(batch_size) >= 1 and not isinstance(batch_size, bool)
+        except (TypeError, ValueError):
+            ok = False
+        if not ok:
+            raise ShapesValueError(f"batch_size must be 'auto' or an integer >= 1, got {batch_size!r}")
     key = jax.random.PRNGKey(0) if key is None else key
 
     sig0 = sig[0] if per_gal else sig
     spec = _spec_of(model, model_kwargs, images[0], sig0, key)
+    if isinstance(batch_size, str):
+        batch_size = auto_batch_size(len(spec.flat_names), ny * nx)
     few = len(spec.flat_names) <= 2
     if iterations is None:
         iterations = max(8 if few else 16, int(exact_steps))
@@ -1113,6 +1123,25 @@ def _quick_schedule(quick, few: bool, iterations: int, exact_steps: int) -> tupl
     if q_it < 1 or not 0 <= q_ex <= q_it:
         raise ShapesValueError(f"quick needs iterations >= 1 and 0 <= exact_steps <= iterations, got {quick!r}")
     return None if (q_it, q_ex) == (iterations, exact_steps) or q_it > iterations else (q_it, q_ex)
+
+
+#: ``free parameters x pixels x galaxies`` per compiled chunk of :func:`auto_batch_size`.
+_AUTO_BATCH_BUDGET = 102_400
+
+
+def auto_batch_size(n_free: int, n_pixels: int) -> int:
+    r"""The default chunk length of :func:`fit_map`: the largest power of two with
+    $k\,N_\mathrm{pix}\,B \le 102400$ ($k$ free parameters, $N_\mathrm{pix}$ pixels per stamp),
+    between :data:`MIN_CHUNK` and 512.
+
+    The fit's largest arrays, the second derivatives of the mean, hold $k^2 N_\mathrm{pix}$
+    numbers per galaxy; a chunk is fastest when they stay in cache. Measured on the 2-core CPU
+    (10 x 10 stamps, ``method="fast"``, every chunk length in one process, 2026-12-22): with 2
+    free parameters 512 was fastest (14.6k gal/s; 256: 13.9k, 128: 12.6k) and with 6 free 128
+    (5.5k gal/s; 64: 5.3k, 256: 4.8k, 512: 3.8k); the robust path was the same at 128 and 512.
+    The rule gives 512 and 128 there (``docs/api/fit.md``)."""
+    b = _AUTO_BATCH_BUDGET // max(int(n_free) * int(n_pixels), 1)
+    return int(min(512, max(MIN_CHUNK, 1 << max(int(b), 1).bit_length() - 1)))
 
 
 #: Chunk length of the second pass of ``method="fast"`` (the quick pass's unconverged rows).

@@ -13,7 +13,7 @@ from numpyro.optim import Minimize
 
 from numpyro_shapes import EllipticityPrior, EllipticityPrior1D, galaxy_model, sims
 from numpyro_shapes.errors import ShapesPrecisionError, ShapesShapeError, ShapesValueError
-from numpyro_shapes.fit import FitStatus, adaptive_moments, fit_map, image_moments, moments_ellipticity
+from numpyro_shapes.fit import MIN_CHUNK, FitStatus, adaptive_moments, auto_batch_size, fit_map, image_moments, moments_ellipticity
 from numpyro_shapes.render import flux_from_peak, gaussian_image
 
 E_REF = jnp.array([0.3, 0.0])
@@ -379,12 +379,26 @@ def test_fit_errors(key):
         fit_map(galaxy_model, st.image, noise_sigma=jnp.ones(3), flux=FLUX)
     with pytest.raises(ShapesValueError, match="nan_policy"):
         fit_map(galaxy_model, st.image, noise_sigma=0.1, flux=FLUX, nan_policy="drop")
+    for bad in (0, 2.5, True, "big", None):
+        with pytest.raises(ShapesValueError, match="batch_size must be 'auto' or an integer >= 1"):
+            fit_map(galaxy_model, st.image, noise_sigma=0.1, flux=FLUX, batch_size=bad)
     jax.config.update("jax_enable_x64", False)
     try:
         with pytest.raises(ShapesPrecisionError, match="jax_enable_x64"):
             fit_map(galaxy_model, st.image, noise_sigma=0.1, flux=FLUX)
     finally:
         jax.config.update("jax_enable_x64", True)
+
+
+def test_auto_batch_size_keeps_free_parameters_times_pixels_times_chunk_bounded():
+    # the measured best chunks on the 2-core CPU: 512 for 2 free, 128 for 6 free (10 x 10 stamps)
+    assert auto_batch_size(2, 100) == 512 and auto_batch_size(6, 100) == 128
+    for k in range(1, 9):
+        for n_pix in (25, 100, 400, 1024, 4096, 10**6):
+            b = auto_batch_size(k, n_pix)
+            assert b & (b - 1) == 0 and MIN_CHUNK <= b <= 512  # a power of two in range
+            assert b == 512 or b == MIN_CHUNK or k * n_pix * b <= 102_400 < k * n_pix * 2 * b
+    assert auto_batch_size(1, 10) == 512 and auto_batch_size(6, 10**6) == MIN_CHUNK
 
 
 def test_bad_and_extreme_inputs_give_flags_or_typed_errors(key):
