@@ -78,13 +78,32 @@ class _Flat(NamedTuple):
     unravel: Callable
 
 
+def _holds_tracer(obj) -> bool:
+    """Whether a constraint (a pytree, or an object with array attributes) holds a tracer."""
+    leaves = jax.tree_util.tree_leaves(obj)
+    return any(isinstance(v, jax.core.Tracer) for leaf in leaves for v in (leaf, *getattr(leaf, "__dict__", {}).values()))
+
+
 def _flat_model(model, kwargs, image, noise_sigma) -> _Flat:
-    sites = _latent_sites(model, kwargs, image, noise_sigma, jax.random.PRNGKey(0))
-    names = tuple(sorted(sites))
-    template = {k: jnp.zeros(jnp.shape(sites[k]["value"])) for k in names}
-    _, unravel = ravel_pytree(template)
-    supports = {k: sites[k]["fn"].support for k in names}
-    return _Flat(names, tuple(tuple(jnp.shape(sites[k]["value"])) for k in names), {k: biject_to(supports[k]) for k in names}, supports, unravel)
+    """Latent sites' names, shapes and supports, from an abstract trace of the model (no
+    arithmetic, no compilation); eagerly only if a support depends on the traced data."""
+    key = jax.random.PRNGKey(0)
+    supports = {}
+
+    def sites_of(img, sig):
+        sites = _latent_sites(model, kwargs, img, sig, key)
+        supports.update({k: v["fn"].support for k, v in sites.items()})
+        return {k: v["value"] for k, v in sites.items()}
+
+    values = jax.eval_shape(sites_of, image, noise_sigma)
+    if any(_holds_tracer(c) for c in supports.values()):
+        sites = _latent_sites(model, kwargs, image, noise_sigma, key)  # a support built from the data
+        supports = {k: v["fn"].support for k, v in sites.items()}
+    names = tuple(sorted(values))
+    shapes = tuple(tuple(values[k].shape) for k in names)
+    _, unravel = ravel_pytree({k: jnp.zeros(shape) for k, shape in zip(names, shapes)})
+    supports = {k: supports[k] for k in names}
+    return _Flat(names, shapes, {k: biject_to(supports[k]) for k in names}, supports, unravel)
 
 
 def _log_density_fn(model, kwargs, flat: _Flat):

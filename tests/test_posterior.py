@@ -100,6 +100,33 @@ def test_positive_site_posterior_is_the_prior_in_the_models_parameters(method):
     assert abs(math.exp(0.125) - math.exp(-0.125)) > 10 * sd_true / math.sqrt(ess)
 
 
+def data_bounded_model(image=None, *, noise_sigma):
+    """A latent site whose support is built from the data (an interval up to the largest pixel)."""
+    a = numpyro.sample("a", dist.Uniform(0.0, jnp.max(image)))
+    numpyro.sample("image", dist.Normal(jnp.zeros_like(image) + a, noise_sigma).to_event(2), obs=image)
+
+
+def test_flat_model_reads_the_sites_abstractly_and_falls_back_for_data_dependent_supports():
+    """The sites' names, shapes and supports as the eager trace gives them, for the galaxy model
+    (abstract trace) and for a support that depends on the traced data (eager fallback: the
+    interval's bound is the data's number, not a leaked tracer)."""
+    flux = float(ns.render.flux_from_peak(jnp.array([0.3, 0.0]), 1.2, 1.0))
+    kw = dict(prior=ns.EllipticityPrior(0.3), size=dist.LogNormal(jnp.log(1.2), 0.5), flux=dist.Normal(flux, 10 * flux),
+              centroid=dist.Normal(jnp.zeros(2), 2.0).to_event(1))
+    img = ns.sims.noisy_stamps(jax.random.PRNGKey(0), jnp.array([0.3, 0.0]), snr=20.0).image[0]
+    flat = posterior._flat_model(ns.galaxy_model, kw, img, 0.1)
+    eager = ns.fit._latent_sites(ns.galaxy_model, kw, img, 0.1, jax.random.PRNGKey(0))
+    assert flat.names == tuple(sorted(eager)) == ("centroid", "e", "flux", "size")
+    assert flat.shapes == tuple(tuple(jnp.shape(eager[k]["value"])) for k in flat.names)
+    assert all(type(flat.supports[k]) is type(eager[k]["fn"].support) for k in flat.names)
+    y = jnp.arange(4.0).reshape(2, 2)
+    flat = posterior._flat_model(data_bounded_model, {}, y, 1.0)
+    assert flat.names == ("a",) and flat.shapes == ((),)
+    assert not posterior._holds_tracer(flat.supports["a"])
+    assert float(flat.supports["a"].upper_bound) == 3.0
+    assert bool(flat.supports["a"](2.5)) and not bool(flat.supports["a"](3.5))
+
+
 @pytest.fixture(scope="module")
 def galaxy_case():
     e = np.asarray(ns.sims.population(jax.random.PRNGKey(10), 32, 0.3))
