@@ -78,6 +78,15 @@ class _Flat(NamedTuple):
     unravel: Callable
 
 
+def _mean_and_se(x) -> tuple[float, float]:
+    """Mean and its standard error ``std(ddof=1)/sqrt(m)``; NaN (without numpy's warnings)
+    where they are undefined: no values for the mean, fewer than two for the error."""
+    x = np.asarray(x, dtype=float)
+    m = x.size
+    mean = float(x.mean()) if m else math.nan
+    return mean, (float(x.std(ddof=1) / math.sqrt(m)) if m > 1 else math.nan)
+
+
 def _holds_tracer(obj) -> bool:
     """Whether a constraint (a pytree, or an object with array attributes) holds a tracer."""
     leaves = jax.tree_util.tree_leaves(obj)
@@ -845,15 +854,15 @@ def check_consistency(
             err = v[use] - truth[use]
             m = use.sum()
             for j, p in enumerate(names):
-                b, sb = err[:, j].mean(), err[:, j].std(ddof=1) / math.sqrt(m)
-                sq = err[:, j] ** 2
-                rows.append(dict(check=f"bias[{p}] {name}", value=float(b), threshold=float(sb), passed=bool(abs(b) <= 3 * sb), n_failed=0, detail=f"mean error over {m} galaxies; threshold = its s.e.; passed = within 3 s.e. of 0"))
-                rows.append(dict(check=f"mse[{p}] {name}", value=float(sq.mean()), threshold=float(sq.std(ddof=1) / math.sqrt(m)), passed=True, n_failed=0, detail="mean squared error; threshold = its s.e."))
+                b, sb = _mean_and_se(err[:, j])
+                sq, s_sq = _mean_and_se(err[:, j] ** 2)
+                rows.append(dict(check=f"bias[{p}] {name}", value=b, threshold=sb, passed=bool(abs(b) <= 3 * sb), n_failed=0, detail=f"mean error over {m} galaxies; threshold = its s.e. (NaN for fewer than 2); passed = within 3 s.e. of 0"))
+                rows.append(dict(check=f"mse[{p}] {name}", value=sq, threshold=s_sq, passed=True, n_failed=0, detail="mean squared error; threshold = its s.e."))
         for j, p in enumerate(names):
-            mses = {name: float(np.mean((v[use, j] - truth[use, j]) ** 2)) for name, v in est.items()}
+            mses = {name: _mean_and_se((v[use, j] - truth[use, j]) ** 2)[0] for name, v in est.items()}
             bestname = min(mses, key=mses.get)
-            d = (est["corrected_map"][use, j] - truth[use, j]) ** 2 - (mu[use, j] - truth[use, j]) ** 2
-            rows.append(dict(check=f"smallest_mse[{p}]", value=float(d.mean()), threshold=float(d.std(ddof=1) / math.sqrt(use.sum())), passed=True, n_failed=0, detail=f"{bestname}; value = MSE(corrected MAP) - MSE(posterior mean) (paired), threshold = its s.e."))
+            d, sd_d = _mean_and_se((est["corrected_map"][use, j] - truth[use, j]) ** 2 - (mu[use, j] - truth[use, j]) ** 2)
+            rows.append(dict(check=f"smallest_mse[{p}]", value=d, threshold=sd_d, passed=True, n_failed=0, detail=f"{bestname}; value = MSE(corrected MAP) - MSE(posterior mean) (paired), threshold = its s.e."))
     table = pd.DataFrame(rows, columns=["check", "value", "threshold", "passed", "n_failed", "detail"])
     per_galaxy = xr.Dataset(per, coords={"galaxy": np.arange(n), "param": names})
     return Consistency(table, per_galaxy)

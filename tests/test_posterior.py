@@ -100,6 +100,18 @@ def test_positive_site_posterior_is_the_prior_in_the_models_parameters(method):
     assert abs(math.exp(0.125) - math.exp(-0.125)) > 10 * sd_true / math.sqrt(ess)
 
 
+def test_mean_and_se_is_nan_without_warnings_where_undefined():
+    import warnings
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # numpy's "Degrees of freedom <= 0" / "Mean of empty slice"
+        assert all(math.isnan(v) for v in posterior._mean_and_se([]))
+        m, se = posterior._mean_and_se([2.0])
+        assert m == 2.0 and math.isnan(se)
+        m, se = posterior._mean_and_se([1.0, 2.0, 4.0])
+    assert m == pytest.approx(7.0 / 3.0) and se == pytest.approx(np.std([1.0, 2.0, 4.0], ddof=1) / math.sqrt(3.0))
+
+
 def data_bounded_model(image=None, *, noise_sigma):
     """A latent site whose support is built from the data (an interval up to the largest pixel)."""
     a = numpyro.sample("a", dist.Uniform(0.0, jnp.max(image)))
