@@ -71,10 +71,11 @@ from jax.experimental import jet
 from jax.flatten_util import ravel_pytree
 from numpyro import handlers
 
+from ._autodiff import derivatives, pruned
 from ._xla import jit
 from .distributions import UniformDisk
 from .expansion import SPAN_ORDER, expected_mode_series, n_distinct_multi_indices
-from .errors import ShapesValueError, check_positive, require_x64
+from .errors import ShapesValueError, check_integer, check_positive, require_x64
 from .fit import MapFit, _fit_with, _freeze, _split_distributions, fit_map, gaussian_observation, map_chunks
 from .models import FREE_CHOICES
 from .render import gaussian_continuum
@@ -294,9 +295,12 @@ def _noise_kind(model, params, obs_site, kwargs) -> str:
 
 
 def _view(model, latent, unravel, flat0, obs_site, kwargs, flat_prior: bool = False) -> _View:
-    def log_prior(tf):
+    def log_prior_of_trace(tf):
         t = _trace(model, unravel(tf), obs_site, **kwargs)
         return sum(jnp.sum(t[k]["fn"].log_prob(t[k]["value"])) for k in latent)
+
+    # without the render the trace also runs (the prior's derivatives need none of it)
+    log_prior = pruned(log_prior_of_trace, flat0)
 
     def site(tf):
         return _unwrap_plain(_trace(model, unravel(tf), obs_site, **kwargs)[obs_site]["fn"])
@@ -354,11 +358,7 @@ def _taylor(f: Callable, t0: jax.Array, order: int) -> jax.Array:
             return jnp.stack([y0, *ys])
         except (KeyError, NotImplementedError):  # a primitive without a jet rule
             pass
-    out, g = [f(t0)], f
-    for _ in range(order):
-        g = jax.jacfwd(g)
-        out.append(g(t0))
-    return jnp.stack(out)
+    return jnp.stack(derivatives(f, t0, order))
 
 
 def cox_snell(loglik: Callable, flat0: jax.Array, mu0: jax.Array, variance: jax.Array) -> tuple[jax.Array, jax.Array]:
@@ -378,13 +378,12 @@ def cox_snell(loglik: Callable, flat0: jax.Array, mu0: jax.Array, variance: jax.
     Returns:
         tuple: ``(b, F)``.
     """
-    fisher = -jax.hessian(loglik)(flat0, mu0)
-    k3 = jax.jacfwd(jax.jacfwd(jax.jacfwd(loglik)))(flat0, mu0)  # E d3L = d3L at d = mu
+    _, _, d2l, k3 = derivatives(lambda tf: loglik(tf, mu0), flat0, 3)  # E d3L = d3L at d = mu
+    fisher = -d2l
     # d_{d_p} of L at d = mu (reverse mode over the data), then its theta-derivatives by forward
     # mode: k tangents instead of P
     dl_dd = lambda tf: jax.grad(loglik, argnums=1)(tf, mu0)  # noqa: E731  (P,)
-    dk = jax.jacfwd(dl_dd)(flat0)  # (P, k): d_{d_p} d_k L
-    djm = jax.jacfwd(jax.jacfwd(dl_dd))(flat0)  # (P, k, k): d_{d_p} d^2_{jm} L
+    _, dk, djm = derivatives(dl_dd, flat0, 2)  # (P, k): d_{d_p} d_k L; (P, k, k): d_{d_p} d^2_{jm} L
     jkjm = jnp.einsum("p,pk,pjm->kjm", variance, dk, djm)  # J_{k,jm}
     finv = jnp.linalg.inv(fisher)
     b = 0.5 * jnp.einsum("ij,km,jkm->i", finv, finv, k3 + 2.0 * jnp.transpose(jkjm, (1, 0, 2)))
@@ -395,8 +394,7 @@ def _first_order_core(view: _View, flat0, method: str):
     if view.noise == "poisson" or method == "loglik":
         b, fisher = cox_snell(view.loglik, flat0, view.mean(flat0), view.variance)
     else:
-        jac = jax.jacfwd(view.mean)(flat0)
-        hess = jax.jacfwd(jax.jacfwd(view.mean))(flat0)
+        _, jac, hess = derivatives(view.mean, flat0, 2)
         b, fisher = first_order_gaussian(jac, hess, view.weight)
     prior_shift = jnp.linalg.solve(fisher, jax.grad(view.log_prior)(flat0))
     return b, prior_shift, fisher
@@ -424,11 +422,7 @@ def _second_order_core(view: _View, flat0, method: str):
 
 def _mean_derivatives(mean: Callable, flat0: jax.Array, order: int = 4) -> tuple:
     """``(D1, ..., D_order)``: nested forward-mode derivatives of ``mean`` (``(P,) + (k,)*m``)."""
-    out, g = [], mean
-    for _ in range(order):
-        g = jax.jacfwd(g)
-        out.append(g(flat0))
-    return tuple(out)
+    return derivatives(mean, flat0, order)[1:]
 
 
 def _second_mv_core(view: _View, flat0, method: str):
@@ -1130,8 +1124,7 @@ def continuum_galaxy_model(
     """
     if free not in FREE_CHOICES:
         raise ShapesValueError(f"free must be one of {FREE_CHOICES}, got {free!r}")
-    if int(order) != order or order < 9:
-        raise ShapesValueError(f"order must be an integer >= 9 (Gauss-Hermite nodes per axis, exact for 4th derivatives), got {order!r}")
+    check_integer("order", order, minimum=9, note="Gauss-Hermite nodes per axis, exact for 4th derivatives")
     check_positive("noise_sigma", noise_sigma)
     check_positive("size", size)
     if free == "e":

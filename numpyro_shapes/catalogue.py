@@ -57,7 +57,7 @@ from typing import Any, Callable, Iterator, NamedTuple, Sequence
 import numpy as np
 
 from ._xla import jit
-from .errors import ShapesShapeError, ShapesValueError, require_x64
+from .errors import ShapesShapeError, ShapesValueError, check_integer, require_x64
 from .fit import FitStatus
 
 __all__ = [
@@ -180,8 +180,7 @@ def make_config(
         flux = _positive_float("flux", flux)
     if method not in ("fast", "robust"):
         raise ShapesValueError(f"method must be 'fast' or 'robust', got {method!r}")
-    if isinstance(chunk_size, bool) or int(chunk_size) != chunk_size or int(chunk_size) < 1:
-        raise ShapesValueError(f"chunk_size must be an integer >= 1, got {chunk_size!r}")
+    check_integer("chunk_size", chunk_size, minimum=1)
     return CatalogueConfig(
         estimators=est, free=fr, sigma_e=_positive_float("sigma_e", sigma_e), size=_positive_float("size", size),
         peak=peak, flux=flux, method=method, chunk_size=int(chunk_size), seed=int(seed),
@@ -1264,8 +1263,8 @@ def run_catalogue(
     distributed = scheduler is not None or dask_workers is not None
     if scheduler is not None and dask_workers is not None:
         raise ShapesValueError("give at most one of scheduler (an existing cluster) and dask_workers (a local cluster)")
-    if dask_workers is not None and (int(dask_workers) != dask_workers or int(dask_workers) < 1):
-        raise ShapesValueError(f"dask_workers must be an integer >= 1, got {dask_workers!r}")
+    if dask_workers is not None:
+        check_integer("dask_workers", dask_workers, minimum=1)
     if not distributed:
         require_x64("run_catalogue")
     parts = Path(parts_dir) if parts_dir is not None else output.with_name(output.name + ".parts")

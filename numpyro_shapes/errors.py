@@ -72,6 +72,19 @@ def check_finite(name: str, x: Any) -> None:
         raise ShapesValueError(f"{name} must be finite, but {n_bad} of its {a.size} values are NaN or inf")
 
 
+def check_integer(name: str, x: Any, *, minimum: int, note: str | None = None) -> int:
+    """``int(x)``; raise unless ``x`` is an integer (``3`` or ``3.0``, not a bool) ``>= minimum``.
+    ``note`` says why the bound, in the message."""
+    try:
+        ok = not isinstance(x, bool) and int(x) == x and int(x) >= minimum
+    except (TypeError, ValueError, OverflowError):
+        ok = False
+    if not ok:
+        why = f" ({note})" if note else ""
+        raise ShapesValueError(f"{name} must be an integer >= {minimum}{why}, got {x!r}")
+    return int(x)
+
+
 def check_positive(name: str, x: Any, *, allow_none: bool = False) -> None:
     """Raise unless every value of a concrete ``x`` is finite and > 0."""
     if x is None:

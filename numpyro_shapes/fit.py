@@ -50,7 +50,8 @@ from numpyro.infer.util import log_density
 from numpyro.optim import Minimize
 
 from ._xla import jit
-from .errors import ShapesShapeError, ShapesValueError, check_image, check_positive, require_x64
+from ._autodiff import pruned, value_grad_hessian
+from .errors import ShapesShapeError, ShapesValueError, check_image, check_integer, check_positive, require_x64
 
 __all__ = [
     "FitStatus",
@@ -426,13 +427,11 @@ def _fit_from_start(image, noise_sigma, x0, f_scale, *, model, kwargs, key, maxi
     x = opt.get_params(state)
 
     # Newton polish of the BFGS end point on the exact Hessian, backtracking line search.
-    grad_f = jax.grad(f)
-    hess_f = jax.hessian(f)
     alphas = 2.0 ** -jnp.arange(12.0)
 
     def newton(carry, _):
         x, n_used = carry
-        g, h = grad_f(x), hess_f(x)
+        f_x, g, h = value_grad_hessian(f, x)
         evals, evecs = jnp.linalg.eigh(0.5 * (h + h.T))
         # Saddle-free Newton: |eigenvalues| (floored) keep the step a descent direction
         # where the Hessian is indefinite; at a proper minimum it is the Newton step.
@@ -442,7 +441,7 @@ def _fit_from_start(image, noise_sigma, x0, f_scale, *, model, kwargs, key, maxi
         ft = jax.vmap(f)(trial)
         j = jnp.argmin(ft)
         ok = jnp.all(jnp.isfinite(step))
-        better = jnp.isfinite(ft[j]) & (ft[j] <= f(x)) & ok
+        better = jnp.isfinite(ft[j]) & (ft[j] <= f_x) & ok
         # In the quadratic region f cannot resolve the decrease any more (it is below
         # rounding): take the full Newton step.
         quadratic = ok & (-(g @ step) < 1e-8) & jnp.isfinite(ft[0]) & (jnp.min(evals) > 0)
@@ -452,10 +451,8 @@ def _fit_from_start(image, noise_sigma, x0, f_scale, *, model, kwargs, key, maxi
     (x, n_iter), _ = jax.lax.scan(newton, (x, jnp.int32(0)), None, length=newton_steps)
     theta = constrain(x)
     theta_flat, _ = ravel_pytree(theta)
-    lp = pb.logp_flat(theta_flat)
-    g = jax.grad(pb.logp_flat)(theta_flat)
-    h = -jax.hessian(pb.logp_flat)(theta_flat)
-    h = 0.5 * (h + h.T)
+    lp, g, h = value_grad_hessian(pb.logp_flat, theta_flat)
+    h = -0.5 * (h + h.T)
     status, gn, dec = _status(theta, pb.names, lp, g, h, tol, boundary)
     return x, n_iter, theta_flat, lp, gn, dec, h, status
 
@@ -686,9 +683,10 @@ def _fit_one_fast(image, noise_sigma, *, model, kwargs, key, iterations, tol, bo
         else:
             jac, m = jax.jacfwd(mu_aux, has_aux=True)(z)
         r = d - m
-        f = 0.5 * jnp.sum(weight * r * r) - lp_fn(z)
-        g = -jac.T @ (weight * r) - jax.grad(lp_fn)(z)
-        h = jac.T @ (weight[:, None] * jac) - jax.hessian(lp_fn)(z)
+        lp, lp_g, lp_h = value_grad_hessian(pruned(lp_fn, z), z)
+        f = 0.5 * jnp.sum(weight * r * r) - lp
+        g = -jac.T @ (weight * r) - lp_g
+        h = jac.T @ (weight[:, None] * jac) - lp_h
         if exact:
             h = h - jnp.einsum("p,pjk->jk", weight * r, hmu)
         out = (jnp.where(jnp.isfinite(f), f, jnp.inf), g, 0.5 * (h + h.T))
@@ -874,10 +872,36 @@ def _runner(model, kwargs, settings: dict, per_gal: bool, method: str = "robust"
     return call
 
 
+def _holds_tracer(obj) -> bool:
+    """Whether a constraint (a pytree, or an object with array attributes) holds a tracer."""
+    leaves = jax.tree_util.tree_leaves(obj)
+    return any(isinstance(v, jax.core.Tracer) for leaf in leaves for v in (leaf, *getattr(leaf, "__dict__", {}).values()))
+
+
+def _abstract_sites(model, kwargs, image, noise_sigma, key, *, supports: bool = False):
+    """The latent sites' values as ``jax.ShapeDtypeStruct`` from an abstract trace of the model
+    (``jax.eval_shape``: no arithmetic, no compilation), and with ``supports=True`` also their
+    supports, concrete: read from the same abstract trace, or from an eager trace where a support
+    holds a tracer (a support built from the data). Returns ``values`` or ``(values, supports)``."""
+    found = {}
+
+    def sites_of(img, sig):
+        sites = _latent_sites(model, kwargs, img, sig, key)
+        found.update({k: v["fn"].support for k, v in sites.items()})
+        return {k: v["value"] for k, v in sites.items()}
+
+    values = jax.eval_shape(sites_of, image, noise_sigma)
+    if not supports:
+        return values
+    if any(_holds_tracer(c) for c in found.values()):
+        sites = _latent_sites(model, kwargs, image, noise_sigma, key)
+        found = {k: v["fn"].support for k, v in sites.items()}
+    return values, found
+
+
 def _spec_of(model, kwargs, image, noise_sigma, key) -> FitSpec:
     """Names and shapes of the latent sites, from an abstract trace (no computation, no compilation)."""
-    values = jax.eval_shape(lambda img, sig: {k: v["value"] for k, v in _latent_sites(model, kwargs, img, sig, key).items()},
-                            image, noise_sigma)
+    values = _abstract_sites(model, kwargs, image, noise_sigma, key)
     names = tuple(sorted(values))
     return FitSpec(model=model, model_kwargs=dict(kwargs), names=names, shapes=tuple(tuple(values[k].shape) for k in names))
 
@@ -1031,12 +1055,7 @@ def _fit_map(at_mode, model, images, noise_sigma, model_kwargs, *, radii, n_angl
         raise ShapesShapeError(f"noise_sigma of shape {jnp.shape(noise_sigma)} does not broadcast to images {(n, ny, nx)}") from None
     per_gal = sig.ndim == 3
     if not (isinstance(batch_size, str) and batch_size == "auto"):
-        try:
-            ok = int(batch_size) == batch_size and int(batch_size) >= 1 and not isinstance(batch_size, bool)
-        except (TypeError, ValueError):
-            ok = False
-        if not ok:
-            raise ShapesValueError(f"batch_size must be 'auto' or an integer >= 1, got {batch_size!r}")
+        check_integer("batch_size", batch_size, minimum=1, note="or 'auto'")
     key = jax.random.PRNGKey(0) if key is None else key
 
     sig0 = sig[0] if per_gal else sig

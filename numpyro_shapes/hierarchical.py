@@ -76,6 +76,7 @@ from numpyro import handlers
 from numpyro.distributions import Distribution
 from numpyro.infer import MCMC, NUTS, init_to_uniform, init_to_value
 
+from ._autodiff import value_grad_hessian
 from ._xla import jit
 from .distributions import EllipticityPrior, UniformDisk
 from .errors import (
@@ -84,6 +85,7 @@ from .errors import (
     check_ellipticity,
     check_finite,
     check_image,
+    check_integer,
     check_positive,
     require_x64,
 )
@@ -898,8 +900,7 @@ def _objective_runner(fit_sigma: bool, g_prior_kind: str, population, correct: b
         f = _log_posterior_fn(fit_sigma, g_prior_kind, population, correct)
 
         def vgh(theta, *args):
-            v, gr = jax.value_and_grad(f)(theta, *args)
-            return v, gr, jax.hessian(f)(theta, *args)
+            return value_grad_hessian(lambda th: f(th, *args), theta)
 
         return jit(vgh)
 
@@ -1167,8 +1168,7 @@ def shear_moments(
     Warns:
         ReweightingWarning: too few interim draws.
     """
-    if isinstance(order, bool) or not isinstance(order, (int, np.integer)) or int(order) < 3:
-        raise ShapesValueError(f"order must be an integer >= 3 (Gauss–Hermite nodes per dimension), got {order!r}")
+    check_integer("order", order, minimum=3, note="Gauss–Hermite nodes per dimension")
     interim = samples if isinstance(samples, InterimSamples) else interim_samples(samples, interim_prior, log_weights=log_weights)
     lap, rw = _laplace(interim, sigma_e=sigma_e, fit_sigma_e=fit_sigma_e, g_prior=g_prior, population=population,
                        correct=correct)

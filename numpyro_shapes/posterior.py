@@ -39,9 +39,10 @@ from numpyro.distributions.transforms import biject_to
 from numpyro.infer.hmc import hmc
 from numpyro.infer.util import log_density
 
+from ._autodiff import value_grad_hessian
 from ._xla import jit
 from .errors import ShapesShapeError, ShapesValueError, check_positive, require_x64
-from .fit import FitStatus, MapFit, _freeze, _latent_sites, fit_map, map_chunks
+from .fit import FitStatus, MapFit, _abstract_sites, _freeze, fit_map, map_chunks
 
 __all__ = [
     "METHODS",
@@ -87,27 +88,10 @@ def _mean_and_se(x) -> tuple[float, float]:
     return mean, (float(x.std(ddof=1) / math.sqrt(m)) if m > 1 else math.nan)
 
 
-def _holds_tracer(obj) -> bool:
-    """Whether a constraint (a pytree, or an object with array attributes) holds a tracer."""
-    leaves = jax.tree_util.tree_leaves(obj)
-    return any(isinstance(v, jax.core.Tracer) for leaf in leaves for v in (leaf, *getattr(leaf, "__dict__", {}).values()))
-
-
 def _flat_model(model, kwargs, image, noise_sigma) -> _Flat:
     """Latent sites' names, shapes and supports, from an abstract trace of the model (no
     arithmetic, no compilation); eagerly only if a support depends on the traced data."""
-    key = jax.random.PRNGKey(0)
-    supports = {}
-
-    def sites_of(img, sig):
-        sites = _latent_sites(model, kwargs, img, sig, key)
-        supports.update({k: v["fn"].support for k, v in sites.items()})
-        return {k: v["value"] for k, v in sites.items()}
-
-    values = jax.eval_shape(sites_of, image, noise_sigma)
-    if any(_holds_tracer(c) for c in supports.values()):
-        sites = _latent_sites(model, kwargs, image, noise_sigma, key)  # a support built from the data
-        supports = {k: v["fn"].support for k, v in sites.items()}
+    values, supports = _abstract_sites(model, kwargs, image, noise_sigma, jax.random.PRNGKey(0), supports=True)
     names = tuple(sorted(values))
     shapes = tuple(tuple(values[k].shape) for k in names)
     _, unravel = ravel_pytree({k: jnp.zeros(shape) for k, shape in zip(names, shapes)})
@@ -701,14 +685,11 @@ class Consistency(NamedTuple):
 
 def _refine(lp_fn, t0, image, sigma, steps: int = 30):
     """Newton ascent of the log density from ``t0`` (step halving on failure)."""
-    g_fn = jax.grad(lp_fn)
-    h_fn = jax.hessian(lp_fn)
 
     def body(t, _):
-        g, h = g_fn(t, image, sigma), h_fn(t, image, sigma)
+        f0, g, h = value_grad_hessian(lambda z: lp_fn(z, image, sigma), t)
         ev, V = jnp.linalg.eigh(0.5 * (h + h.T))
         step = -V @ ((V.T @ g) / -jnp.abs(ev))  # saddle-free Newton: ascent direction
-        f0 = lp_fn(t, image, sigma)
 
         def try_(carry, _):
             a, best = carry

@@ -48,7 +48,7 @@ import numpy as np
 from ._xla import jit
 from .bias import Corrected, noise_bias
 from .distributions import EllipticityPrior, EllipticityPrior1D
-from .errors import ShapesShapeError, ShapesValueError, check_ellipticity, check_positive, is_concrete
+from .errors import ShapesShapeError, ShapesValueError, check_ellipticity, check_integer, check_positive, is_concrete
 from .models import galaxy_model
 from .render import flux_from_peak
 
@@ -289,8 +289,7 @@ def prior_quadrature_1d(sigma_e: Any, n: int = 64) -> tuple[Array, Array]:
     Returns:
         tuple: ``(nodes, weights)`` -- ``(n, 2)`` ellipticities $(x_k, 0)$ and ``(n,)`` weights.
     """
-    if int(n) != n or n < 2:
-        raise ShapesValueError(f"n must be an integer >= 2, got {n!r}")
+    check_integer("n", n, minimum=2)
     x, w = np.polynomial.legendre.leggauss(int(n))
     x = jnp.asarray(x)
     w = jnp.asarray(w) * jnp.exp(EllipticityPrior1D(sigma_e).log_prob(x))
@@ -311,8 +310,7 @@ def quantile_population_1d(sigma_e: Any, n: int) -> Array:
     Returns:
         ``(n, 2)`` ellipticities sorted by $e_1$.
     """
-    if int(n) != n or n < 1:
-        raise ShapesValueError(f"n must be an integer >= 1, got {n!r}")
+    check_integer("n", n, minimum=1)
     prior = EllipticityPrior1D(sigma_e)
     q = (jnp.arange(int(n)) + 0.5) / n
 

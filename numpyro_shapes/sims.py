@@ -26,7 +26,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from .distributions import EllipticityPrior, EllipticityPrior1D
-from .errors import ShapesShapeError, ShapesValueError, check_ellipticity, check_positive
+from .errors import ShapesShapeError, ShapesValueError, check_ellipticity, check_integer, check_positive
 from .models import render_mean
 from .render import flux_from_peak, quad_order_for
 from .shear import lens
@@ -219,8 +219,7 @@ def ring(n: int, e_mod: float, *, angle0: float = 0.0) -> jax.Array:
     Returns:
         ``(n, 2)`` ellipticities.
     """
-    if int(n) != n or n < 2:
-        raise ShapesValueError(f"n must be an integer >= 2, got {n!r}")
+    check_integer("n", n, minimum=2)
     if not (0.0 <= float(e_mod) < 1.0):
         raise ShapesValueError(f"e_mod must lie in [0, 1), got {e_mod!r}")
     theta = angle0 + jnp.pi * jnp.arange(int(n)) / n

@@ -11,7 +11,7 @@ import numpyro
 import numpyro.distributions as dist
 import pytest
 
-from numpyro_shapes import galaxy_model, sims
+from numpyro_shapes import sims
 from numpyro_shapes.bias import first_order_gaussian, noise_bias, second_order_bias
 from numpyro_shapes.errors import ShapesValueError
 from numpyro_shapes.models import render_mean

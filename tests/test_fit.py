@@ -380,7 +380,7 @@ def test_fit_errors(key):
     with pytest.raises(ShapesValueError, match="nan_policy"):
         fit_map(galaxy_model, st.image, noise_sigma=0.1, flux=FLUX, nan_policy="drop")
     for bad in (0, 2.5, True, "big", None):
-        with pytest.raises(ShapesValueError, match="batch_size must be 'auto' or an integer >= 1"):
+        with pytest.raises(ShapesValueError, match=r"batch_size must be an integer >= 1 \(or 'auto'\)"):
             fit_map(galaxy_model, st.image, noise_sigma=0.1, flux=FLUX, batch_size=bad)
     jax.config.update("jax_enable_x64", False)
     try:

@@ -134,7 +134,7 @@ def test_flat_model_reads_the_sites_abstractly_and_falls_back_for_data_dependent
     y = jnp.arange(4.0).reshape(2, 2)
     flat = posterior._flat_model(data_bounded_model, {}, y, 1.0)
     assert flat.names == ("a",) and flat.shapes == ((),)
-    assert not posterior._holds_tracer(flat.supports["a"])
+    assert not ns.fit._holds_tracer(flat.supports["a"])
     assert float(flat.supports["a"].upper_bound) == 3.0
     assert bool(flat.supports["a"](2.5)) and not bool(flat.supports["a"](3.5))
 

@@ -17,6 +17,11 @@ from numpyro_shapes.bias import noise_bias, second_order_gaussian
 from numpyro_shapes.render import flux_from_peak
 from numpyro_shapes.reproduce import analytic
 
+#: One worker runs this module and the session's tiny reproduction: the evaluator and the
+#: derivative programs it is built from are traced once per process (JAX caches the traced
+#: inner functions), not again in a second worker.
+pytestmark = pytest.mark.xdist_group("tiny_reproduction")
+
 SIGMA10 = float(sims.noise_sigma_for_snr(10.0))
 X = np.array([-0.45, 0.1, 0.3, 0.62, 0.85])  # includes the pixel-dominated regime
 

@@ -26,6 +26,9 @@ def _e0(comp):
 FLUX = float(sims.PAPER.flux(jnp.array([0.3, 0.0])))
 
 
+pytestmark = pytest.mark.xdist_group("tab1d")  # one worker builds the tables and compiles their fits
+
+
 @pytest.fixture(scope="module")
 def tables():
     return {c: tab1d.build_table(c) for c in (1, 2)}

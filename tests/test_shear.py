@@ -392,6 +392,7 @@ def example():
     return _load("shear_bias")
 
 
+@pytest.mark.xdist_group("shear_example")  # one worker: the example's fit programs traced once
 def test_example_ring_mle_measured_m_matches_prediction(example):
     """The example's ring test (ν = 40, MLE): measured m11 (noise part) within 2σ of the prediction."""
     out = example.main(n_base=16, snr=40.0, **_SHORT)
@@ -413,6 +414,7 @@ def test_example_ring_mle_measured_m_matches_prediction(example):
     np.testing.assert_allclose(gl.m[0, 0], raw.m[0, 0] - test.predicted.m[0, 0], rtol=1e-10)
 
 
+@pytest.mark.xdist_group("shear_example")  # one worker: the example's fit programs traced once
 def test_paired_design_is_the_plus_minus_g_design_and_isotropy(example):
     """Rotated partners with rotated noise = the same galaxy at -g with the same noise, so c = 0
     by construction; m_12, m_21 consistent with zero; m_22 measured (g_2 != 0) vs its prediction."""
@@ -430,6 +432,7 @@ def test_paired_design_is_the_plus_minus_g_design_and_isotropy(example):
         assert np.isfinite(float(res.m[i, i])) and float(res.dm_err[i, i]) > 0
 
 
+@pytest.mark.xdist_group("shear_example")  # one worker: the example's fit programs traced once
 def test_additive_bias_consistent_with_zero(example):
     """Independent noise for the 90-degree partners: c is measured (not cancelled) and is zero.
 
@@ -444,6 +447,7 @@ def test_additive_bias_consistent_with_zero(example):
     assert abs(float(res.m[1, 0] - res.m_ref[1, 0])) < 3 * float(res.dm_err[1, 0])
 
 
+@pytest.mark.xdist_group("shear_example")  # one worker: the example's fit programs traced once
 def test_1d_population_mle_short(example):
     """1-D population (e1 fits), ν = 40: measured m within 2σ of the prediction on the same galaxies."""
     base = example.population_base_1d(16)
@@ -510,3 +514,26 @@ def test_ring_map_prior_bias_is_removed_at_snr_40(example):
     assert abs(m_raw) > 10 * err  # the prior's bias is really there
     assert abs(m_raw - float(t.predicted.m[0, 0])) < 3 * err
     assert abs(m_pg) < 0.2 * abs(m_raw)
+
+
+def test_integer_arguments_get_a_typed_error_naming_the_argument_and_its_bound():
+    """Every integer argument goes through ``errors.check_integer``: a bool, a fraction, a string,
+    None or a number below the bound is a ShapesValueError naming the argument and its bound,
+    never a bare TypeError from ``int()``; an integral float is accepted."""
+    from numpyro_shapes.catalogue import make_config
+    from numpyro_shapes.errors import check_integer
+    from numpyro_shapes.hierarchical import shear_moments
+
+    calls = {
+        "n must be an integer >= 2": lambda v: shear.prior_quadrature_1d(0.3, n=v),
+        "n must be an integer >= 1": lambda v: shear.quantile_population_1d(0.3, v),
+        "n must be an integer >= 2,": lambda v: sims.ring(v, 0.3),
+        "chunk_size must be an integer >= 1": lambda v: make_config(chunk_size=v),
+        r"order must be an integer >= 3 \(Gauss–Hermite": lambda v: shear_moments(None, None, order=v),
+    }
+    for match, call in calls.items():
+        for bad in (True, 2.5, "big", None, -1):
+            with pytest.raises(ShapesValueError, match=match):
+                call(bad)
+    assert check_integer("k", 4.0, minimum=1) == 4 and type(check_integer("k", np.int64(3), minimum=3)) is int
+    assert len(sims.ring(4.0, 0.3)) == 4
