@@ -646,38 +646,56 @@ def _reference_square(cov, center, n, order):
     return jnp.where(swap, p.T, p)
 
 
+def _rule_image(which: str, th):
+    from numpyro_shapes import render
+
+    fn = render._render_square if which == "rule" else _reference_square
+    return 1.7 * fn(covariance(th[:2], th[2], 0.6), th[3:5], 10, 12)
+
+
+_DERIVATIVES = {"value": lambda f: f, "jacfwd": jax.jacfwd, "jacfwd^2": lambda f: jax.jacfwd(jax.jacfwd(f)),
+                "jacrev": jax.jacrev, "hessian": jax.hessian, "vmap": lambda f: jax.vmap(jax.jacfwd(jax.jacfwd(f)))}
+
+
+@functools.cache
+def _rule_program(which: str, name: str):
+    """One jitted program per (renderer, derivative), shared by both parameter sets (same worker)."""
+    return jax.jit(_DERIVATIVES[name](functools.partial(_rule_image, which)))
+
+
+@functools.cache
+def _directional_program(which: str, k: int):
+    """The k-th derivative along a unit direction ``v`` at ``th`` (both arguments: one program)."""
+
+    def nth(th, v):
+        g = lambda t: _rule_image(which, th + t * v)  # noqa: E731
+        for _ in range(k):
+            g = jax.jacfwd(g)
+        return g(0.0)
+
+    return jax.jit(nth)
+
+
+@pytest.mark.xdist_group("render_rule")  # one worker: the second parameter set reuses the programs
 @pytest.mark.parametrize("e", [(0.3, -0.2), (-0.55, 0.7)])  # quadrature along x / along y
 def test_derivative_rule_equals_autodiff_of_the_formula(e):
     """The renderer's own JVP rule (``_cdf_sums``) gives JAX's autodiff of the plain formula:
     values, full first and second derivatives in (e, size, centroid) forward and reverse,
     directional third and fourth derivatives, and under vmap."""
-    from numpyro_shapes import render
-
-    def image(fn, th):
-        cov = covariance(th[:2], th[2], 0.6)
-        return 1.7 * fn(cov, th[3:5], 10, 12)
-
     th = jnp.array([*e, 1.3, 5.2, 4.7])
-    new, ref = functools.partial(image, render._render_square), functools.partial(image, _reference_square)
 
     def close(a, b, what):
         a, b = np.asarray(a), np.asarray(b)
         np.testing.assert_allclose(a, b, rtol=0, atol=1e-13 * np.abs(b).max(), err_msg=what)
 
-    for name, d in (("value", lambda f: f), ("jacfwd", jax.jacfwd), ("jacfwd^2", lambda f: jax.jacfwd(jax.jacfwd(f))),
-                    ("jacrev", jax.jacrev), ("hessian", jax.hessian)):
-        close(jax.jit(d(new))(th), jax.jit(d(ref))(th), name)
+    for name in ("value", "jacfwd", "jacfwd^2", "jacrev", "hessian"):
+        close(_rule_program("rule", name)(th), _rule_program("plain", name)(th), name)
     for v in np.random.default_rng(4).normal(size=(2, 5)):
-        def nth(f, k, v=jnp.asarray(v / np.linalg.norm(v))):
-            g = lambda t: f(th + t * v)  # noqa: E731
-            for _ in range(k):
-                g = jax.jacfwd(g)
-            return g(0.0)
-
+        v = jnp.asarray(v / np.linalg.norm(v))
         for k in (3, 4):
-            close(jax.jit(lambda: nth(new, k))(), jax.jit(lambda: nth(ref, k))(), f"order {k}")
+            close(_directional_program("rule", k)(th, v), _directional_program("plain", k)(th, v), f"order {k}")
     batch = th + jnp.asarray(np.random.default_rng(5).uniform(-0.05, 0.05, (6, 5)))
-    close(jax.vmap(jax.jacfwd(jax.jacfwd(new)))(batch), jax.vmap(jax.jacfwd(jax.jacfwd(ref)))(batch), "vmap")
+    close(_rule_program("rule", "vmap")(batch), _rule_program("plain", "vmap")(batch), "vmap")
 
 
 
