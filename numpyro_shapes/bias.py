@@ -299,7 +299,7 @@ def _view(model, latent, unravel, flat0, obs_site, kwargs, flat_prior: bool = Fa
         t = _trace(model, unravel(tf), obs_site, **kwargs)
         return sum(jnp.sum(t[k]["fn"].log_prob(t[k]["value"])) for k in latent)
 
-    # without the render the trace also runs (the prior's derivatives need none of it)
+    # the trace also renders the image, which the prior does not use: drop it before differentiating
     log_prior = pruned(log_prior_of_trace, flat0)
 
     def site(tf):
