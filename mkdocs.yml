@@ -55,6 +55,7 @@ nav:
   - Hierarchical shear: hierarchical.md
   - Beyond the paper: beyond_paper.md
   - Running on a survey: survey.md
+  - Performance log: performance.md
   - API reference:
       - api/index.md
       - api/render.md
