@@ -75,6 +75,8 @@ from jax.scipy.special import logsumexp
 from numpyro import handlers
 from numpyro.distributions import Distribution
 from numpyro.infer import MCMC, NUTS, init_to_uniform, init_to_value
+from numpyro.infer.hmc import hmc
+from numpyro.infer.util import log_density
 
 from ._autodiff import value_grad_hessian
 from ._xla import jit
@@ -624,29 +626,57 @@ def _nuts_settings(num_warmup, num_samples, num_chains, target_accept_prob):
         raise ShapesValueError(f"target_accept_prob must be in (0, 1), got {target_accept_prob!r}")
 
 
-def _mcmc_for(model, *, num_warmup, num_samples, num_chains, target_accept_prob, init_strategy, dense_mass, progress_bar, cache_key):
-    """An ``MCMC`` object, reused between calls with the same settings and data shapes so that
-    repeated inferences (coverage runs) compile once (``jit_model_args=True``)."""
-
-    def build():
-        kernel = NUTS(model, target_accept_prob=float(target_accept_prob), dense_mass=dense_mass,
-                      init_strategy=init_strategy)
-        return MCMC(kernel, num_warmup=int(num_warmup), num_samples=int(num_samples), num_chains=int(num_chains),
-                    chain_method="sequential", progress_bar=progress_bar, jit_model_args=True)
-
-    if cache_key is None:
-        return build()
-    return _cached(("mcmc",) + cache_key, build)
+def _mcmc_for(model, *, num_warmup, num_samples, num_chains, target_accept_prob, init_strategy, dense_mass, progress_bar):
+    """A NumPyro ``MCMC`` object (``jit_model_args=True``), for :func:`joint_shear_posterior`
+    and for ``shear_posterior(progress_bar=True)``."""
+    kernel = NUTS(model, target_accept_prob=float(target_accept_prob), dense_mass=dense_mass, init_strategy=init_strategy)
+    return MCMC(kernel, num_warmup=int(num_warmup), num_samples=int(num_samples), num_chains=int(num_chains),
+                chain_method="sequential", progress_bar=progress_bar, jit_model_args=True)
 
 
-def _summaries(mcmc: MCMC, names: tuple, extra_posterior: dict | None = None):
-    """``(groups, mean, cov, mcmc_stderr, r_hat)`` from a finished run: ``groups`` are the
-    ``posterior`` and ``sample_stats`` ``xarray.Dataset`` s (made ArviZ data by
+def _whitened_nuts(potential_gen, *, d, num_warmup, num_samples, num_chains, target_accept_prob):
+    r"""``run(key, *args) -> (z, diverging, accept_prob, num_steps, potential_energy)``, each
+    ``(num_chains, num_samples, ...)``: NumPyro's NUTS kernel (``numpyro.infer.hmc.hmc``, the
+    functional form of ``NUTS``) on ``potential_gen(*args)`` over $z \in \mathbb{R}^d$, dense mass
+    matrix adapted from the identity, chains started uniformly in $|z_j| < 1$ (at $z = 0$, the
+    mode, where that start has no finite potential) and run one after the other (``lax.map``).
+
+    One jitted program, compiled once per settings and argument shapes and reused by later
+    calls. NumPyro's ``MCMC.run`` instead compiles its sampling loop at every call (0.22:
+    ``fori_collect`` passes a new ``jax.jit`` wrapper of its body as a static argument of a
+    module-level jitted loop), and every compiled loop stays in that loop's jit cache: a few
+    hundred calls in one process (a coverage study) use up the process's memory-map limit and
+    the next XLA compilation segfaults (``docs/hierarchical.md``)."""
+    init_kernel, sample_kernel = hmc(potential_fn_gen=potential_gen, algo="NUTS")
+
+    def run(key, *args):
+        def chain(kc):
+            k0, k1 = jax.random.split(kc)
+            z0 = jax.random.uniform(k0, (d,), minval=-1.0, maxval=1.0)
+            z0 = jnp.where(jnp.isfinite(potential_gen(*args)(z0)), z0, jnp.zeros(d))
+            state = init_kernel(z0, num_warmup, target_accept_prob=target_accept_prob, dense_mass=True,
+                                model_args=args, rng_key=k1)
+            state = jax.lax.fori_loop(0, num_warmup, lambda _, st: sample_kernel(st, model_args=args), state)
+
+            def step(st, _):
+                st = sample_kernel(st, model_args=args)
+                return st, (st.z, st.diverging, st.accept_prob, st.num_steps, st.potential_energy)
+
+            return jax.lax.scan(step, state, None, length=num_samples)[1]
+
+        return jax.lax.map(chain, jax.random.split(key, num_chains))
+
+    return jit(run)
+
+
+def _summaries(samples: dict, extra: dict, names: tuple, extra_posterior: dict | None = None):
+    """``(groups, mean, cov, mcmc_stderr, r_hat)`` from a finished run's draws and sampler
+    statistics, each ``(chain, draw, ...)``: ``groups`` are the ``posterior`` and
+    ``sample_stats`` ``xarray.Dataset`` s (made ArviZ data by
     :func:`~numpyro_shapes.posterior.to_arviz`, which works on ArviZ 0.2x and 1.x)."""
     import arviz as az
     import xarray as xr
 
-    samples = mcmc.get_samples(group_by_chain=True)
     g = np.asarray(samples["g"])  # (chain, draw, 2)
     cd = {"chain": np.arange(g.shape[0]), "draw": np.arange(g.shape[1])}
     post = {"g": (("chain", "draw", "component"), g)}
@@ -657,7 +687,6 @@ def _summaries(mcmc: MCMC, names: tuple, extra_posterior: dict | None = None):
         a = np.asarray(samples[v])  # (chain, draw, galaxy, 2)
         post[k] = (("chain", "draw", "galaxy", "e_component"), a)
         coords.update(galaxy=np.arange(a.shape[2]), e_component=["e1", "e2"])
-    extra = mcmc.get_extra_fields(group_by_chain=True)
     stats = {k: (("chain", "draw"), np.asarray(extra[k])) for k in ("diverging", "accept_prob", "num_steps", "potential_energy") if k in extra}
     groups = {"posterior": xr.Dataset(post, coords=coords), "sample_stats": xr.Dataset(stats, coords=cd)}
     theta = [g[..., 0], g[..., 1]] + ([np.asarray(samples["sigma_e"])] if "sigma_e" in names else [])
@@ -721,8 +750,10 @@ def shear_posterior(
     gives the mode and Laplace covariance, NUTS samples $z$ with $\theta = \hat\theta + L z$
     (dense mass matrix adapted from the identity, chains started uniformly in $|z_j| < 1$), so
     a short warmup suffices and the cost is a fixed number of likelihood gradients, each linear
-    in the number of draws $n_\mathrm{gal} K$. Repeated calls with the same settings and data
-    shapes reuse one compilation.
+    in the number of draws $n_\mathrm{gal} K$. The chains run in one jitted program (NumPyro's
+    functional ``hmc`` kernel in a ``lax.scan``): repeated calls with the same settings and data
+    shapes reuse one compilation and compile nothing more (NumPyro's ``MCMC.run`` compiles and
+    keeps a new loop at every call; see ``docs/hierarchical.md``).
 
     Args:
         samples: ``(n_gal, K, 2)`` draws, ArviZ data from :func:`numpyro_shapes.posterior.sample`,
@@ -740,7 +771,8 @@ def shear_posterior(
         target_accept_prob: NUTS target acceptance probability.
         min_ess: warn when a galaxy's reweighting ESS at the posterior mean is below it.
         max_interim_error: warn when the interim Monte Carlo error exceeds this many posterior sd.
-        progress_bar: NumPyro's progress bar.
+        progress_bar: NumPyro's progress bar; runs NumPyro's ``MCMC`` instead of the jitted loop
+            (same sampler and settings, but it compiles its loop again at every call).
 
     Returns:
         :class:`ShearPosterior`.
@@ -768,26 +800,41 @@ def shear_posterior(
     nt = _newton(interim, sigma_e=sig0, fit_sigma_e=fit_sigma, g_prior=gp_newton, population=population, correct=correct)
     loc, tril = _whitening(nt)
 
-    cacheable = not fit_sigma and not isinstance(g_prior, Distribution)
-    if cacheable:
-        def model(data, s, t, m, lt):
-            shear_model(data, sigma_e=s, g_prior=t, population=population, correct=correct, loc=m, scale_tril=lt)
-
-        tau = None if g_prior is None else jnp.asarray(float(g_prior))
-        args = (interim, jnp.asarray(float(sigma_e)), tau, loc, tril)
-        ck = (interim.e.shape, g_prior is None, population, bool(correct), int(num_warmup), int(num_samples), int(num_chains),
-              float(target_accept_prob), bool(progress_bar))
-    else:
+    fields = ("diverging", "accept_prob", "num_steps", "potential_energy")
+    if progress_bar:  # NumPyro's MCMC, for its progress bar (compiles its loop at every call)
         def model(data, m, lt):
             shear_model(data, sigma_e=sigma_e, g_prior=g_prior, population=population, correct=correct, loc=m, scale_tril=lt)
 
-        args = (interim, loc, tril)
-        ck = None
-    mcmc = _mcmc_for(model, num_warmup=num_warmup, num_samples=num_samples, num_chains=num_chains,
-                     target_accept_prob=target_accept_prob, init_strategy=init_to_uniform(radius=1.0), dense_mass=True,
-                     progress_bar=progress_bar, cache_key=ck)
-    mcmc.run(key, *args, extra_fields=("diverging", "accept_prob", "num_steps", "potential_energy"))
-    groups, mean, cov, mc, rhat = _summaries(mcmc, names)
+        mcmc = _mcmc_for(model, num_warmup=num_warmup, num_samples=num_samples, num_chains=num_chains,
+                         target_accept_prob=target_accept_prob, init_strategy=init_to_uniform(radius=1.0), dense_mass=True,
+                         progress_bar=True)
+        mcmc.run(key, interim, loc, tril, extra_fields=fields)
+        samples, extra = mcmc.get_samples(group_by_chain=True), mcmc.get_extra_fields(group_by_chain=True)
+    else:
+        cacheable = not fit_sigma and not isinstance(g_prior, Distribution)
+        settings = dict(d=len(names), num_warmup=int(num_warmup), num_samples=int(num_samples), num_chains=int(num_chains),
+                        target_accept_prob=float(target_accept_prob))
+        if cacheable:  # sigma_e and the Gaussian width of g are arguments: one program serves every value
+            def potential_gen(data, s, t, m, lt):
+                kw = dict(sigma_e=s, g_prior=t, population=population, correct=correct, loc=m, scale_tril=lt)
+                return lambda z: -log_density(shear_model, (data,), kw, {"z": z})[0]
+
+            tau = None if g_prior is None else jnp.asarray(float(g_prior))
+            args = (interim, jnp.asarray(float(sigma_e)), tau, loc, tril)
+            ck = ("nuts", interim.e.shape, g_prior is None, population, bool(correct), tuple(sorted(settings.items())))
+            run = _cached(ck, lambda: _whitened_nuts(potential_gen, **settings))
+        else:  # a prior distribution closed over: a program for this call (freed with it)
+            def potential_gen(data, m, lt):
+                kw = dict(sigma_e=sigma_e, g_prior=g_prior, population=population, correct=correct, loc=m, scale_tril=lt)
+                return lambda z: -log_density(shear_model, (data,), kw, {"z": z})[0]
+
+            args = (interim, loc, tril)
+            run = _whitened_nuts(potential_gen, **settings)
+        z, div, acc, nsteps, pe = (np.asarray(a) for a in run(key, *args))
+        theta = np.asarray(loc) + z @ np.asarray(tril).T  # (chain, draw, d)
+        samples = {"g": theta[..., :2], **({"sigma_e": theta[..., 2]} if fit_sigma else {})}
+        extra = dict(zip(fields, (div, acc, nsteps, pe)))
+    groups, mean, cov, mc, rhat = _summaries(samples, extra, names)
 
     sig_at = mean[2] if fit_sigma else float(sigma_e)
     rw = reweighting(interim, jnp.asarray(mean[:2]), sig_at, fit_sigma_e=fit_sigma, population=population, correct=correct)
@@ -1325,9 +1372,10 @@ def joint_shear_posterior(
 
     mcmc = _mcmc_for(model, num_warmup=num_warmup, num_samples=num_samples, num_chains=num_chains,
                      target_accept_prob=target_accept_prob, init_strategy=init_to_value(values={"g": jnp.zeros(2), "e_s": e0}), dense_mass=bool(dense_mass),
-                     progress_bar=progress_bar, cache_key=None)
+                     progress_bar=progress_bar)
     mcmc.run(key, jnp.asarray(images, jnp.float64), extra_fields=("diverging", "accept_prob", "num_steps", "potential_energy"))
-    groups, mean, cov, mc, rhat = _summaries(mcmc, names, extra_posterior={"e_s": "e_s"})
+    groups, mean, cov, mc, rhat = _summaries(mcmc.get_samples(group_by_chain=True), mcmc.get_extra_fields(group_by_chain=True),
+                                             names, extra_posterior={"e_s": "e_s"})
     groups["posterior"].attrs.update(method="joint", n_gal=n)
     idata = to_arviz(groups)
     nan = np.full(len(names), np.nan)

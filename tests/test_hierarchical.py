@@ -11,6 +11,7 @@ of their own Monte Carlo or binomial errors, with fixed seeds.
 from __future__ import annotations
 
 import importlib.util
+import logging
 import math
 import pathlib
 import warnings
@@ -218,6 +219,28 @@ def test_reweighted_likelihood_matches_quadrature(toy):
         assert abs(exact) > 10 * err, (exact, err)  # the likelihood really changes over this step
     assert np.max(np.abs(pulls)) < 4, pulls
     assert np.max(np.abs(wrong_pulls)) > 10, wrong_pulls
+
+
+@pytest.mark.xdist_group("hierarchical_toy")  # one worker builds the toy fixture
+def test_repeated_shear_posterior_compiles_nothing_and_the_progress_bar_path_agrees(toy, caplog):
+    """A second call with the same settings and data shapes compiles nothing: NumPyro's
+    ``MCMC.run`` compiled its sampling loop at every call and kept every compiled loop, so a few
+    hundred calls in one process (the coverage test) exhausted the memory-map limit and the
+    next compilation segfaulted. The progress-bar path (NumPyro's MCMC) samples the same posterior."""
+    interim = toy["interim"]
+    kw = dict(sigma_e=SIGMA_E, num_warmup=150, num_samples=300)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", H.ReweightingWarning)
+        H.shear_posterior(interim, None, key=jax.random.PRNGKey(2), **kw)
+        with jax.log_compiles(), caplog.at_level(logging.WARNING, logger="jax"):
+            again = H.shear_posterior(interim, None, key=jax.random.PRNGKey(3), **kw)
+        compiled = [r.getMessage()[:120] for r in caplog.records if "Compiling" in r.getMessage()]
+        assert not compiled, compiled[:3]
+        bar = H.shear_posterior(interim, None, key=jax.random.PRNGKey(4), progress_bar=True, **kw)
+    assert again.idata.posterior["g"].shape == bar.idata.posterior["g"].shape == (2, 300, 2)
+    err = np.sqrt(again.mcmc_stderr**2 + bar.mcmc_stderr**2)
+    assert np.all(np.abs(again.mean - bar.mean) < 4 * err), (again.mean, bar.mean, err)
+    assert np.all(np.abs(again.stderr / bar.stderr - 1) < 0.3)
 
 
 @pytest.mark.xdist_group("hierarchical_toy")  # one worker builds the toy fixture
