@@ -4,16 +4,13 @@ one persistent XLA compilation cache shared by the pytest-xdist workers of a run
 The cache lives in a temporary folder made by the controller for this run only (removed when
 the run ends), so it never carries anything from one run to the next; inside a run a function
 compiled by one worker (the same model, shapes and settings) is loaded by the other instead of
-being compiled again. ``NUMPYRO_SHAPES_TEST_JAX_CACHE=0`` switches it off, ``=1`` forces it on.
+being compiled again. ``NUMPYRO_SHAPES_TEST_JAX_CACHE=0`` switches it off.
 
-It is off by default in a run that selects the ``slow`` tests (``-m slow``). Those are long
-statistical loops, where compilation is a small part of the time, and they compile NumPyro's
-samplers hundreds of times over, each time loading the executable from the cache. On jaxlib 0.9.2
-(CPU, 2026-12-22) one such load crashed the worker with a segmentation fault inside XLA's
-``deserialize_executable`` (``tests/test_hierarchical.py::test_pixel_coverage_of_nuts_intervals``,
-25 minutes into the run). Loading cached CPU executables has known crashes upstream
-(jax-ml/jax#28908: a deserialized executable with LAPACK calls). The default run loads each
-cached program about once per worker and has not crashed in the project's clean-clone CIs.
+A slow run (``-m slow``) crashed twice in XLA (2026-12-22: once in ``deserialize_executable``
+with this cache on, once in ``backend_compile_and_load`` with it off), 30 minutes into
+``test_pixel_coverage_of_nuts_intervals``. The cause was not the cache: NumPyro's ``MCMC.run``
+compiled and kept a new sampling loop at every call until the process ran out of memory
+mappings; ``hierarchical.shear_posterior`` no longer uses it (``docs/hierarchical.md``).
 """
 
 import os
@@ -45,13 +42,8 @@ def pytest_configure(config):
 
 
 def _cache_wanted(config) -> bool:
-    """The shared compilation cache: on unless switched off, or a run of the ``slow`` tests
-    (module docstring) that does not force it on."""
-    flag = os.environ.get("NUMPYRO_SHAPES_TEST_JAX_CACHE")
-    if flag is not None:
-        return flag != "0"
-    marks = (config.getoption("markexpr", "") or "").replace("not slow", "")
-    return "slow" not in marks
+    """The shared compilation cache: on unless ``NUMPYRO_SHAPES_TEST_JAX_CACHE=0``."""
+    return os.environ.get("NUMPYRO_SHAPES_TEST_JAX_CACHE", "1") != "0"
 
 
 #: LLVM optimisation level of the test run's XLA:CPU compilations (``XLA_FLAGS``), unless
