@@ -1058,8 +1058,10 @@ def _fit_map(at_mode, model, images, noise_sigma, model_kwargs, *, radii, n_angl
         check_integer("batch_size", batch_size, minimum=1, note="or 'auto'")
     key = jax.random.PRNGKey(0) if key is None else key
 
-    sig0 = sig[0] if per_gal else sig
-    spec = _spec_of(model, model_kwargs, images[0], sig0, key)
+    # The first stamp, taken on the host: an eager ``images[0]`` compiles a slice for every new n.
+    image0 = jnp.asarray(np.asarray(images)[0])
+    sig0 = jnp.asarray(np.asarray(sig)[0]) if per_gal else sig
+    spec = _spec_of(model, model_kwargs, image0, sig0, key)
     if isinstance(batch_size, str):
         batch_size = auto_batch_size(len(spec.flat_names), ny * nx)
     few = len(spec.flat_names) <= 2
@@ -1073,7 +1075,7 @@ def _fit_map(at_mode, model, images, noise_sigma, model_kwargs, *, radii, n_angl
         boundary=float(boundary), edge_radii=tuple(float(r) for r in edge_radii),
     )
     if method == "fast":
-        _check_fixed_scale(model, model_kwargs, images[0], sig0, key)
+        _check_fixed_scale(model, model_kwargs, image0, sig0, key)
         coarse = tuple(sorted(dict(coarse_kwargs or {}).items()))
         if coarse and int(exact_steps) < 1:
             raise ShapesValueError("coarse_kwargs needs exact_steps >= 1 (the exact steps make the mode the model's own)")
@@ -1086,12 +1088,15 @@ def _fit_map(at_mode, model, images, noise_sigma, model_kwargs, *, radii, n_angl
         if q is not None:
             passes.insert(0, dict(fast, iterations=q[0], exact_steps=q[1], judge_last=False))
         out, rows = None, np.arange(n)
+        # Rows are gathered and scattered on the host: jnp's ``images[rows]`` and ``.at[rows].set``
+        # would compile a small program for every new count of rows left to refit.
+        host_images, host_sig = np.asarray(images), (np.asarray(sig) if per_gal else None)
         for settings_k in passes:  # each pass refits, from its starts, what the last left unconverged
-            sub = sig[rows] if per_gal else sig
             refit = out is not None  # fixed-length chunks: one compilation however many rows come back
+            imgs, sub = (host_images[rows], host_sig[rows] if per_gal else sig) if refit else (images, sig)
             bs = min(int(batch_size), _REFIT_CHUNK) if refit else int(batch_size)
-            got = _run_chunks(_runner(model, model_kwargs, settings_k, per_gal, "fast"), images[rows], sub, per_gal, bs, exact=refit)
-            out = got if out is None else jax.tree_util.tree_map(lambda a, b: a.at[rows].set(b), out, got)
+            got = _run_chunks(_runner(model, model_kwargs, settings_k, per_gal, "fast"), imgs, sub, per_gal, bs, exact=refit)
+            out = got if out is None else _set_rows(out, rows, got)
             rows = rows[np.asarray(got[8]) != FitStatus.CONVERGED]
             if not rows.size:
                 break
@@ -1099,16 +1104,17 @@ def _fit_map(at_mode, model, images, noise_sigma, model_kwargs, *, radii, n_angl
         fast_rows = np.ones(n, bool)
         redo = rows
         if fallback and redo.size:
-            sub = sig[redo] if per_gal else sig
-            again = _run_chunks(_runner(model, model_kwargs, settings, per_gal), images[redo], sub, per_gal, int(batch_size))
-            out = jax.tree_util.tree_map(lambda a, b: a.at[redo].set(b), out, again)
+            sub = host_sig[redo] if per_gal else sig
+            bs = min(int(batch_size), _FALLBACK_CHUNK)  # fixed length: one compilation for any count
+            again = _run_chunks(_runner(model, model_kwargs, settings, per_gal), host_images[redo], sub, per_gal, bs, exact=True)
+            out = _set_rows(out, redo, again)
             fast_rows[redo] = False
     else:
         if at_mode is not None:
             raise ShapesValueError("at_mode needs method='fast'")
         out = _run_chunks(_runner(model, model_kwargs, settings, per_gal), images, sig, per_gal, int(batch_size))
         extra, fast_rows = None, np.zeros(n, bool)
-    theta, flat, lp, gn, dec, h, nit, best, status = out
+    theta, flat, lp, gn, dec, h, nit, best, status = jax.tree_util.tree_map(jnp.asarray, out)
     noise_out = sig if per_gal else jnp.broadcast_to(sig, (n,) + sig.shape)
     return MapFit(theta, flat, lp, gn, dec, h, nit, best, status, noise_out, spec), extra, fast_rows
 
@@ -1166,6 +1172,11 @@ def auto_batch_size(n_free: int, n_pixels: int) -> int:
 #: Chunk length of the second pass of ``method="fast"`` (the quick pass's unconverged rows).
 _REFIT_CHUNK = 256
 
+#: Chunk length of ``method="fast"``'s robust fallback (the few rows the fast passes leave
+#: unconverged): one fixed length, so the robust program compiles once whatever their count,
+#: and short, because the robust path is slow (44-238 gal/s) and a chunk runs in full.
+_FALLBACK_CHUNK = 32
+
 #: Smallest compiled chunk: fewer stamps are padded up to it, so small calls (a handful of
 #: fallback refits, a short S/N point) share one compilation instead of compiling per size.
 MIN_CHUNK = 32
@@ -1201,14 +1212,18 @@ def map_chunks(run: Callable, arrays: tuple, batch_size: int, *, threads: int = 
         return run(*arrays)
     bs = _chunk_length(n, batch_size, exact)
 
+    # Slicing and padding are done in NumPy: eager jnp slices and concatenations would compile
+    # a small program for every new chunk remainder ``n % bs``.
+    arrays = tuple(np.asarray(a) for a in arrays)
+
     def pad(a, m):
-        return a if m == bs else jnp.concatenate([a, jnp.broadcast_to(a[-1:], (bs - m,) + a.shape[1:])])
+        return a if m == bs else np.concatenate([a, np.broadcast_to(a[-1:], (bs - m,) + a.shape[1:])])
 
     def chunk(start):
         parts = [a[start : start + bs] for a in arrays]
         m = parts[0].shape[0]
-        out = jax.block_until_ready(run(*(pad(a, m) for a in parts)))
-        return jax.tree_util.tree_map(lambda a: np.asarray(a[:m]), out)
+        out = jax.block_until_ready(run(*(jnp.asarray(pad(a, m)) for a in parts)))
+        return jax.tree_util.tree_map(lambda a: np.asarray(a)[:m], out)
 
     starts = list(range(0, n, bs))
     # The first chunk runs alone: it traces and compiles ``run``. NumPyro's effect-handler
@@ -1222,6 +1237,20 @@ def map_chunks(run: Callable, arrays: tuple, batch_size: int, *, threads: int = 
     else:
         chunks += [chunk(s) for s in rest]
     return jax.tree_util.tree_map(lambda *a: jnp.asarray(np.concatenate(a)), *chunks)
+
+
+def _set_rows(out, rows: np.ndarray, new):
+    """Every leaf of ``out`` with ``leaf[rows]`` replaced by ``new``'s, as host arrays.
+
+    A NumPy scatter: ``out.at[rows].set(new)`` on JAX arrays would compile a program for each
+    new ``rows.size`` (the refit passes return a different count of rows at every call)."""
+
+    def put(a, b):
+        a = np.array(a)  # a writable host copy
+        a[rows] = np.asarray(b)
+        return a
+
+    return jax.tree_util.tree_map(put, out, new)
 
 
 #: Runner calls already traced and compiled: (runner key, chunk length, argument shapes).

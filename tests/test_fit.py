@@ -454,6 +454,28 @@ def test_fast_path_fallback_refits_the_failures_with_the_robust_path():
     np.testing.assert_array_equal(np.asarray(fast.flat)[keep], np.asarray(bare.flat)[keep])
 
 
+def test_repeated_fast_fits_compile_nothing_whatever_the_count_of_refitted_rows(caplog):
+    """A second fast fit of another batch in the same chunk length compiles nothing, though its
+    refit passes and robust fallback see other counts of rows: rows are gathered, padded and
+    scattered on the host (eager jnp indexing compiled a program per count) and the fallback
+    runs at one fixed chunk length (it compiled one per power of two)."""
+    import logging
+
+    kw = dict(flux=FLUX, free="e1", iterations=3, exact_steps=1, method="fast")  # as the fallback test
+    redo = []
+    for i, n in enumerate((60, 50)):  # both padded to one chunk of 64
+        st = sims.noisy_stamps(jax.random.PRNGKey(11 + i), jnp.tile(E_REF, (n, 1)), snr=10.0)
+        caplog.clear()
+        with jax.log_compiles(), caplog.at_level(logging.WARNING, logger="jax"):
+            bare = fit_map(galaxy_model, st.image, noise_sigma=st.noise_sigma, fallback=False, **kw)
+            res = fit_map(galaxy_model, st.image, noise_sigma=st.noise_sigma, **kw)
+        compiled = [r.getMessage()[:120] for r in caplog.records if "Compiling" in r.getMessage()]
+        redo.append(int((~np.asarray(bare.converged)).sum()))
+        assert res.flat.shape == (n, 1) and np.all(np.isfinite(np.asarray(res.flat)))
+    assert redo[0] != redo[1] and min(redo) > 0, redo  # the fallback ran on different counts
+    assert not compiled, compiled[:3]
+
+
 def test_coarse_gauss_newton_steps_give_the_models_own_mode():
     """coarse_kwargs={"quad_order": 4} (galaxy_model's default, "auto"): cheaper renders in the
     Gauss-Newton steps only; the mode, log density, Hessian and status are the full model's (the
