@@ -454,22 +454,6 @@ def _heat_partials_jvp(n, order, k, primals, tangents):
     return _heat_partials(x, n, order, k), jnp.tensordot(dx, _heat_partials(x, n, order, k + 1), axes=(0, 0))
 
 
-@functools.partial(jax.custom_jvp, nondiff_argnums=(1, 2))
-def _heat_to_second(x: jax.Array, n: int, order: int) -> tuple[jax.Array, jax.Array, jax.Array]:
-    """The render and its first and second partials in $x$ from one set of node sums
-    (centroid orders <= 4; the render is the order-0 sum)."""
-    d_c = _centroid_derivatives(x, n, order, 4)
-    return d_c[0, 0], _input_tensor(d_c, 1, n), _input_tensor(d_c, 2, n)
-
-
-@_heat_to_second.defjvp
-def _heat_to_second_jvp(n, order, primals, tangents):
-    (x,), (dx,) = primals, tangents
-    p, t1, t2 = _heat_to_second(x, n, order)
-    t3 = _heat_partials(x, n, order, 3)
-    return (p, t1, t2), tuple(jnp.tensordot(dx, t, axes=(0, 0)) for t in (t1, t2, t3))
-
-
 def _inputs(cov: jax.Array, center: jax.Array) -> jax.Array:
     return jnp.stack([cov[0, 0], cov[1, 1], cov[0, 1], center[0], center[1]])
 
@@ -479,28 +463,30 @@ def _render_of_inputs(x: jax.Array, n: int, order: int) -> jax.Array:
     return _render_square_direct(cov, x[3:], n, order, True)
 
 
-@functools.partial(jax.custom_jvp, nondiff_argnums=(2, 3))
-def _render_and_tangent(x: jax.Array, dx: jax.Array, n: int, order: int) -> tuple[jax.Array, jax.Array]:
-    r"""$(P(x), \partial_x P\cdot dx)$ by the node-sum rule; differentiated once more, all of
-    $P$, $\partial_x P\cdot dx$ and their tangents
-    $\partial_x P\cdot x_t$, $\partial_x^2 P[dx, x_t] + \partial_x P\cdot dx_t$ come from
-    the heat equation's one set of node sums (:func:`_heat_to_second`)."""
-    return jax.jvp(lambda y: _render_of_inputs(y, n, order), (x,), (dx,))
+@functools.partial(jax.custom_jvp, nondiff_argnums=(1, 2))
+def _first_partials(x: jax.Array, n: int, order: int) -> jax.Array:
+    r"""``(5, n, n)``: $\partial P/\partial x_i$ by the node-sum rule (one $\Phi$, $\varphi$ for
+    the five tangents); its derivative, $\partial_x^2 P\cdot x_t$, from the heat equation
+    (:func:`_heat_partials`, and so on to any order)."""
+    return jnp.moveaxis(jax.jacfwd(lambda y: _render_of_inputs(y, n, order))(x), -1, 0)
 
 
-@_render_and_tangent.defjvp
-def _render_and_tangent_jvp(n, order, primals, tangents):
-    (x, dx), (xt, dxt) = primals, tangents
-    p, t1, t2 = _heat_to_second(x, n, order)
+@_first_partials.defjvp
+def _first_partials_jvp(n, order, primals, tangents):
+    (x,), (xt,) = primals, tangents
+    return _first_partials(x, n, order), jnp.tensordot(xt, _heat_partials(x, n, order, 2), axes=(0, 0))
 
-    def d1(v):  # first partials along v
-        return jnp.tensordot(v, t1, axes=(0, 0))
 
-    # d2P[dx, xt] contracted one input at a time: under the nested vmaps of jacfwd(jacfwd)
-    # dx carries the inner tangents and xt the outer, so this is 5k + 5k^2 products per
-    # pixel, where one einsum over the pair (a, b) forms their 25 k^2 outer products first
-    d2 = jnp.tensordot(xt, jnp.tensordot(dx, t2, axes=(0, 0)), axes=(0, 0))
-    return (p, d1(dx)), (d1(xt), d2 + d1(dxt))
+@functools.partial(jax.custom_jvp, nondiff_argnums=(1, 2))
+def _render_value(x: jax.Array, n: int, order: int) -> jax.Array:
+    """$P(x)$ by the node-sum rule, differentiated through :func:`_first_partials`."""
+    return _render_of_inputs(x, n, order)
+
+
+@_render_value.defjvp
+def _render_value_jvp(n, order, primals, tangents):
+    (x,), (xt,) = primals, tangents
+    return _render_value(x, n, order), jnp.tensordot(xt, _first_partials(x, n, order), axes=(0, 0))
 
 
 @functools.partial(jax.custom_jvp, nondiff_argnums=(2, 3))
@@ -509,13 +495,22 @@ def _render_ruled(cov: jax.Array, center: jax.Array, n: int, order: int) -> jax.
 
 
 def _render_ruled_jvp(n, order, primals, tangents):
+    r"""$(P,\ \partial_x P\cdot dx)$ as :func:`_render_value` and a contraction of
+    :func:`_first_partials`, both functions of the primals alone.
+
+    The tangent is a linear function of ``dx`` outside any ``custom_jvp`` call: reverse mode
+    linearises this rule with the tangents unknown, and JAX (>= 0.11) gives every output of a
+    ``custom_jvp`` call that takes an unknown input an unknown value, which neither a primal
+    output nor a transpose accepts. Differentiated again, the second partials come from the
+    heat equation's node sums, which do not grow with the number of tangents."""
     cov, center = primals
     dcov, dcenter = (jnp.zeros_like(p) if type(t) is SymbolicZero else t for p, t in zip(primals, tangents))
     if type(tangents[1]) is SymbolicZero:
         # a fixed centroid: the node-sum rule at every order (fewer sums than the heat
         # equation's for tangents in the covariance alone)
         return jax.jvp(lambda c: _render_square_direct(c, center, n, order, True), (cov,), (dcov,))
-    return _render_and_tangent(_inputs(cov, center), _inputs(dcov, dcenter), n, order)
+    x = _inputs(cov, center)
+    return _render_value(x, n, order), jnp.tensordot(_inputs(dcov, dcenter), _first_partials(x, n, order), axes=(0, 0))
 
 
 _render_ruled.defjvp(_render_ruled_jvp, symbolic_zeros=True)
