@@ -223,12 +223,20 @@ def _laplace_is_one(image, sigma, t_map, h_map, key, *, lp_fn, num_draws, df, sc
 # --------------------------------------------------------------------------------------
 
 
+def _arviz_major() -> int:
+    """ArviZ's major version, read without touching names that ArviZ 1.x removed (reading
+    ``arviz.InferenceData`` there prints a ``MigrationWarning``)."""
+    import arviz as az
+
+    return int(az.__version__.split(".")[0])
+
+
 def to_arviz(groups: dict) -> Any:
     """ArviZ data from ``{group: xarray.Dataset}``: ``arviz.InferenceData`` on ArviZ 0.2x,
     ``xarray.DataTree`` (what ArviZ 1.x works on) where ``InferenceData`` is gone."""
-    import arviz as az
+    if _arviz_major() < 1:
+        import arviz as az
 
-    if hasattr(az, "InferenceData") and int(az.__version__.split(".")[0]) < 1:
         return az.InferenceData(**groups)
     import xarray as xr
 
@@ -294,7 +302,7 @@ def _psis(log_weights: np.ndarray):
     # zero-weight draws (outside the support) enter as a weight far below every finite one
     floor = np.where(finite.any(-1), np.where(finite, lw, np.inf).min(-1), 0.0) - 1e3
     lw = np.where(finite, lw, floor[:, None])
-    if hasattr(az, "psislw"):  # ArviZ 0.2x
+    if _arviz_major() < 1:
         out, k = az.psislw(lw)
     else:  # ArviZ 1.x moved it (arviz_stats, another signature): the same algorithm, here
         out, k = psislw_numpy(lw)
@@ -513,12 +521,9 @@ def sample(
         settings = dict(num_draws=int(num_draws), df=float(df), scale=float(scale))
     run = _sampler(method, model, model_kwargs, settings, flat)
     bs = 32 if batch_size is None else int(batch_size)
-    # Chunks run from two threads, as fit_map's do. Under jax 0.10.2 the same sampler program
-    # executing at once from two threads wedged XLA's CPU runtime for good (the 6-parameter
-    # model with laplace-is, 256 stamps: both threads parked in block_until_ready at 13 % CPU),
-    # the batched-LAPACK pool deadlock for which pyproject.toml excludes jax 0.10.x
-    # (tests/test_platform.py). Under 0.9.2 that case runs (2.0 s) and 2-parameter laplace-is
-    # on 1000 galaxies goes from 191-215 to 229-287 galaxies/s (docs/posterior.md).
+    # Chunks run from two threads, as fit_map's do (docs/posterior.md). On jaxlib 0.10/0.11 the
+    # sampler's batched LAPACK calls are chained inside its program (_xla.serialise_lapack), so
+    # the two threads' programs cannot deadlock the CPU runtime's pool.
     threads = 2
     out = map_chunks(lambda *a: run(*a, key), (imgs, sig, fit.flat, fit.hessian, jnp.arange(n)), bs, threads=threads)
     out = {k: np.asarray(v) for k, v in out.items()}
