@@ -1059,8 +1059,8 @@ def _fit_map(at_mode, model, images, noise_sigma, model_kwargs, *, radii, n_angl
     key = jax.random.PRNGKey(0) if key is None else key
 
     # The first stamp, taken on the host: an eager ``images[0]`` compiles a slice for every new n.
-    image0 = jnp.asarray(np.asarray(images)[0])
-    sig0 = jnp.asarray(np.asarray(sig)[0]) if per_gal else sig
+    image0 = jax.device_put(np.asarray(images)[0])
+    sig0 = jax.device_put(np.asarray(sig)[0]) if per_gal else sig
     spec = _spec_of(model, model_kwargs, image0, sig0, key)
     if isinstance(batch_size, str):
         batch_size = auto_batch_size(len(spec.flat_names), ny * nx)
@@ -1114,7 +1114,7 @@ def _fit_map(at_mode, model, images, noise_sigma, model_kwargs, *, radii, n_angl
             raise ShapesValueError("at_mode needs method='fast'")
         out = _run_chunks(_runner(model, model_kwargs, settings, per_gal), images, sig, per_gal, int(batch_size))
         extra, fast_rows = None, np.zeros(n, bool)
-    theta, flat, lp, gn, dec, h, nit, best, status = jax.tree_util.tree_map(jnp.asarray, out)
+    theta, flat, lp, gn, dec, h, nit, best, status = jax.tree_util.tree_map(jax.device_put, out)
     noise_out = sig if per_gal else jnp.broadcast_to(sig, (n,) + sig.shape)
     return MapFit(theta, flat, lp, gn, dec, h, nit, best, status, noise_out, spec), extra, fast_rows
 
@@ -1212,8 +1212,9 @@ def map_chunks(run: Callable, arrays: tuple, batch_size: int, *, threads: int = 
         return run(*arrays)
     bs = _chunk_length(n, batch_size, exact)
 
-    # Slicing and padding are done in NumPy: eager jnp slices and concatenations would compile
-    # a small program for every new chunk remainder ``n % bs``.
+    # Slicing and padding are done in NumPy, and NumPy arrays reach the device by ``device_put``:
+    # eager jnp slices, concatenations and ``jnp.asarray`` (jax >= 0.10 stages a NumPy array
+    # through a compiled identity) would compile a small program for every new shape.
     arrays = tuple(np.asarray(a) for a in arrays)
 
     def pad(a, m):
@@ -1222,7 +1223,7 @@ def map_chunks(run: Callable, arrays: tuple, batch_size: int, *, threads: int = 
     def chunk(start):
         parts = [a[start : start + bs] for a in arrays]
         m = parts[0].shape[0]
-        out = jax.block_until_ready(run(*(jnp.asarray(pad(a, m)) for a in parts)))
+        out = jax.block_until_ready(run(*(jax.device_put(pad(a, m)) for a in parts)))
         return jax.tree_util.tree_map(lambda a: np.asarray(a)[:m], out)
 
     starts = list(range(0, n, bs))
@@ -1236,7 +1237,7 @@ def map_chunks(run: Callable, arrays: tuple, batch_size: int, *, threads: int = 
             chunks += list(pool.map(chunk, rest))
     else:
         chunks += [chunk(s) for s in rest]
-    return jax.tree_util.tree_map(lambda *a: jnp.asarray(np.concatenate(a)), *chunks)
+    return jax.tree_util.tree_map(lambda *a: jax.device_put(np.concatenate(a)), *chunks)
 
 
 def _set_rows(out, rows: np.ndarray, new):

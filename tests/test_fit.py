@@ -78,7 +78,8 @@ def nu10_stamps():
     return sims.noisy_stamps(jax.random.PRNGKey(10), jnp.tile(E_REF, (200, 1)), snr=10.0)
 
 
-@pytest.mark.parametrize("prior", [EllipticityPrior(0.3), None], ids=["MAP", "MLE"])
+@pytest.mark.parametrize("prior", [pytest.param(EllipticityPrior(0.3), id="MAP"),
+                                   pytest.param(None, id="MLE", marks=pytest.mark.slow)])  # MLE: in -m slow
 def test_global_mode_matches_brute_force_grid(nu10_stamps, prior):
     n = 128 if prior is not None else 100  # both fit in one chunk of 128 (shared with the nu = 20 test)
     images, sigma = nu10_stamps.image[:n], float(nu10_stamps.noise_sigma)
@@ -153,7 +154,12 @@ def test_one_component_fit_matches_grid(key):
     assert np.max(np.abs(np.asarray(res.params["e1"]) - best)) < 1e-6
 
 
-@pytest.mark.parametrize("nu, n, prior", [(10.0, 200, None), (10.0, 200, EllipticityPrior(0.3)), (20.0, 100, None), (20.0, 100, EllipticityPrior(0.3))], ids=["nu10-mle", "nu10-map", "nu20-mle", "nu20-map"])
+@pytest.mark.parametrize("nu, n, prior", [
+    pytest.param(10.0, 200, None, id="nu10-mle", marks=pytest.mark.slow),  # the long statistical runs: -m slow
+    pytest.param(10.0, 200, EllipticityPrior(0.3), id="nu10-map", marks=pytest.mark.slow),
+    pytest.param(20.0, 100, None, id="nu20-mle"),
+    pytest.param(20.0, 100, EllipticityPrior(0.3), id="nu20-map"),
+])
 def test_no_failures_at_nu10_and_nu20(nu, n, prior):
     """Paper setup, MLE and MAP: none of 200 (nu=10) or 100 (nu=20) stamps fails. At nu = 10
     the production path (``method="fast"`` with its robust fallback; the robust path alone is
@@ -199,6 +205,7 @@ def test_failure_rate_below_one_in_a_thousand_at_nu10(prior):
         assert c["ON_BOUNDARY"] == 0, c
 
 
+@pytest.mark.slow  # a long statistical run, in `-m slow` (issue 34: the default run stays under 8 min)
 def test_six_parameter_fit_pulls_have_unit_variance(key):
     """e + size + flux + centroid free at S/N 40: truth recovered, Laplace errors honest."""
     n = 100
@@ -447,7 +454,10 @@ def test_fast_path_fallback_refits_the_failures_with_the_robust_path():
     redo = np.flatnonzero(~np.asarray(bare.converged))
     assert 0 < redo.size < n  # the test exercises the fallback
     fast = fit_map(galaxy_model, st.image, method="fast", **kw)
-    robust = fit_map(galaxy_model, st.image[redo], **kw)  # the robust path on the failures only
+    # the robust path on the failures only, at the fallback's chunk length: the same program
+    # (at another batch length XLA may vectorise differently, and a fit stopped after 3
+    # iterations can then flip its status at the margin)
+    robust = fit_map(galaxy_model, st.image[redo], batch_size=32, **kw)
     for a, b in zip(jax.tree_util.tree_leaves(fast[:-1]), jax.tree_util.tree_leaves(robust[:-1])):
         np.testing.assert_array_equal(np.asarray(a)[redo], np.asarray(b))
     keep = np.setdiff1d(np.arange(n), redo)
