@@ -86,6 +86,37 @@ def pytest_unconfigure(config):
         os.environ.pop(_CACHE_ENV, None)
 
 
+#: The smoke run (``-m smoke``: ``.ci/run`` runs it on Python 3.12 with the newest jax and
+#: ArviZ 1.x): node-id prefixes of default-run tests covering render (against GalSim, and the
+#: renderer's derivative rules in forward and reverse mode), fit (fast and robust, fallback,
+#: compilation), the correction, posterior laplace-is and NUTS, hierarchical and the catalogue
+#: in process. Each also runs in the default suite.
+SMOKE = (
+    "tests/test_platform.py",
+    "tests/test_render.py::test_matches_galsim_real_space",
+    "tests/test_render.py::test_psf_convolution_matches_galsim_convolve",
+    "tests/test_render.py::test_derivative_rule_equals_autodiff_of_the_formula",
+    "tests/test_fit.py::test_fast_path_fallback_refits_the_failures_with_the_robust_path",
+    "tests/test_fit.py::test_repeated_fast_fits_compile_nothing_whatever_the_count_of_refitted_rows",
+    "tests/test_fit.py::test_failing_galaxy_is_flagged_not_propagated",
+    "tests/test_bias.py::test_correct_on_fits_and_monte_carlo_bias_removal",
+    "tests/test_bias.py::test_six_parameter_terms_and_errors",
+    "tests/test_posterior.py::test_linear_gaussian_posterior_matches_closed_form",
+    "tests/test_posterior.py::test_datatree_output_for_arviz_1",
+    "tests/test_hierarchical.py::test_nuts_and_laplace_match_the_exact_posterior",
+    "tests/test_hierarchical.py::test_datatree_output_for_arviz_1",
+    "tests/test_hierarchical.py::test_example_runs",
+    "tests/test_catalogue.py::test_npz_one_row_per_object_with_named_status",
+    "tests/test_catalogue.py::test_killed_run_resumes_without_redoing_chunks",
+)
+
+
+def pytest_collection_modifyitems(config, items):
+    for item in items:
+        if item.nodeid.startswith(SMOKE):
+            item.add_marker(pytest.mark.smoke)
+
+
 @pytest.fixture
 def key():
     """A fixed PRNG key; tests split it, never reseed by hand."""

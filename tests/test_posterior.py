@@ -152,6 +152,7 @@ def galaxy_case():
     return dict(e=e, st=st, kw=kw, fit=fit, nuts=nuts, lis=lis)
 
 
+@pytest.mark.slow  # a long statistical run, in `-m slow` (issue 34: the default run stays under 8 min)
 @pytest.mark.xdist_group("galaxy_nuts")  # one worker builds galaxy_case and compiles the NUTS runner once
 def test_galaxy_laplace_is_agrees_with_nuts(galaxy_case):
     nuts, lis = galaxy_case["nuts"], galaxy_case["lis"]
@@ -169,6 +170,7 @@ def test_galaxy_laplace_is_agrees_with_nuts(galaxy_case):
     assert np.all(np.abs(sd_n[trusted] / sd_i[trusted] - 1) < 0.15)
 
 
+@pytest.mark.slow  # a long statistical run, in `-m slow` (issue 34: the default run stays under 8 min)
 @pytest.mark.xdist_group("galaxy_nuts")
 def test_map_matches_the_posterior_mode_and_the_check_can_fail(galaxy_case):
     c = galaxy_case
@@ -206,8 +208,9 @@ def test_flags_unmixed_chains_and_unreliable_weights():
 @pytest.mark.xdist_group("galaxy_nuts")  # the NUTS runner of galaxy_case (same settings, chunk of 32)
 def test_sbc_two_parameter_galaxy_nuts():
     """100 stamps with e drawn from the prior at S/N 20: uniform ranks (chi-square, 10 bins).
-    The default run keeps the SBC machinery checked by ``test_sbc_detects_an_overconfident_posterior``
-    and NUTS on the galaxy by ``test_galaxy_laplace_is_agrees_with_nuts``."""
+    The default run keeps the SBC machinery checked by the overconfident case of
+    ``test_sbc_laplace_is_passes_and_detects_an_overconfident_posterior`` and NUTS on the galaxy
+    by the example's test (``tests/test_examples.py::test_posterior_vs_map_runs``)."""
     flux = float(ns.render.flux_from_peak(jnp.array([0.3, 0.0]), 1.2, 1.0))
     res = posterior.sbc(
         ns.galaxy_model, jax.random.PRNGKey(42), n_stamps=100, noise_sigma=float(ns.sims.noise_sigma_for_snr(20.0)),
@@ -218,7 +221,8 @@ def test_sbc_two_parameter_galaxy_nuts():
 
 
 @pytest.mark.xdist_group("sbc_laplace")  # one worker: the two share the model and its compilation
-@pytest.mark.parametrize("factor", [1.0, 0.5], ids=["calibrated", "overconfident"])
+@pytest.mark.parametrize("factor", [pytest.param(1.0, id="calibrated", marks=pytest.mark.slow),  # in -m slow
+                                    pytest.param(0.5, id="overconfident")])
 def test_sbc_laplace_is_passes_and_detects_an_overconfident_posterior(factor):
     """Simulate with σ, infer with factor·σ: uniform ranks at factor 1 (the χ² test accepts);
     at factor 1/2 ranks pile up at the ends and it rejects."""
@@ -260,7 +264,7 @@ def test_datatree_output_for_arviz_1(monkeypatch, linear_data):
     import xarray as xr
 
     monkeypatch.setattr(az, "__version__", "1.0.0")
-    monkeypatch.delattr(az, "psislw")  # gone from ArviZ 1.x's top level: the fallback runs
+    monkeypatch.delattr(az, "psislw", raising=False)  # gone from ArviZ 1.x's top level: the fallback runs
     y, sigma = linear_data
     dt = posterior.sample(linear_model, y, noise_sigma=sigma, method="laplace-is", num_draws=500)
     assert isinstance(dt, xr.DataTree) and set(dt.children) == {"posterior", "sample_stats", "diagnostics", "map"}  # laplace-is: no warmup group
