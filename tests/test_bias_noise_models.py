@@ -105,7 +105,7 @@ def _derivs(f, b):
     return f(b), jax.jacfwd(f)(b), jax.jacfwd(jax.jacfwd(f))(b)
 
 
-@pytest.mark.slow  # a long statistical run, in `-m slow` (issue 34: the default run stays under 8 min)
+@pytest.mark.slow  # a long statistical run: in `-m slow`, out of the default run
 def test_mc_correlated_noise_first_and_second_order_within_two_sigma(key):
     n_pairs = 3000
     sig = float(sims.noise_sigma_for_snr(40.0))
@@ -138,7 +138,7 @@ def test_mc_correlated_noise_first_and_second_order_within_two_sigma(key):
     assert abs(mean) > 10 * se  # the bias is resolved
 
 
-@pytest.mark.slow  # a long statistical run, in `-m slow` (issue 34: the default run stays under 8 min)
+@pytest.mark.slow  # a long statistical run: in `-m slow`, out of the default run
 def test_mc_poisson_first_order_within_two_sigma(key):
     n = 12000
     sky = 50.0
@@ -171,7 +171,7 @@ def _sigma_map(sigma):
     return sigma * np.sqrt(ramp / ramp.mean())
 
 
-@pytest.mark.slow  # a long statistical run, in `-m slow` (issue 34: the default run stays under 8 min)
+@pytest.mark.slow  # a long statistical run: in `-m slow`, out of the default run
 def test_mc_variance_map_first_and_second_order_within_two_sigma(key):
     """Per-pixel variance map at S/N 40: MC mean bias of the 1-D e1 MLE vs b1 + b2 from the map,
     within 2 sigma. (For this ramp a uniform noise of the same mean variance predicts nearly

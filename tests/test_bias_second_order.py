@@ -380,7 +380,7 @@ def _mean_se(x):
     return float(np.mean(x)), float(np.std(x, ddof=1) / np.sqrt(x.size))
 
 
-@pytest.mark.slow  # a long statistical run, in `-m slow` (issue 34: the default run stays under 8 min)
+@pytest.mark.slow  # a long statistical run: in `-m slow`, out of the default run
 def test_mc_first_order_corrected_mle_at_snr_40_leaves_the_predicted_second_order_residual(key):
     from numpyro_shapes.fit import fit_map
 

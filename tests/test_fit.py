@@ -205,7 +205,7 @@ def test_failure_rate_below_one_in_a_thousand_at_nu10(prior):
         assert c["ON_BOUNDARY"] == 0, c
 
 
-@pytest.mark.slow  # a long statistical run, in `-m slow` (issue 34: the default run stays under 8 min)
+@pytest.mark.slow  # a long statistical run: in `-m slow`, out of the default run
 def test_six_parameter_fit_pulls_have_unit_variance(key):
     """e + size + flux + centroid free at S/N 40: truth recovered, Laplace errors honest."""
     n = 100

@@ -363,7 +363,7 @@ def test_finite_sample_correction_removes_the_shrinkage(key):
             assert m_proj < -4 * m_proj_err, (m, m_err)
 
 
-@pytest.mark.slow  # a long statistical run, in `-m slow` (issue 34: the default run stays under 8 min)
+@pytest.mark.slow  # a long statistical run: in `-m slow`, out of the default run
 def test_laplace_coverage_on_toy_populations(key):
     """200 independent toy populations: the Laplace 68% / 95% intervals contain the truth at
     the nominal rate (binomial errors over 400 intervals)."""
@@ -437,7 +437,7 @@ def _stage1(images, sigma, key, draws=DRAWS):
     return fit, idata
 
 
-@pytest.mark.slow  # a long statistical run, in `-m slow` (issue 34: the default run stays under 8 min)
+@pytest.mark.slow  # a long statistical run: in `-m slow`, out of the default run
 @pytest.mark.xdist_group("hierarchical")
 def test_two_stage_agrees_with_joint(key):
     """8 galaxies at S/N 20: the two-stage posterior of g (64 laplace-is draws under the interim
@@ -459,7 +459,7 @@ def test_two_stage_agrees_with_joint(key):
     assert joint.idata.posterior["e_s"].shape[-2:] == (8, 2)
 
 
-@pytest.mark.slow  # a long statistical run, in `-m slow` (issue 34: the default run stays under 8 min)
+@pytest.mark.slow  # a long statistical run: in `-m slow`, out of the default run
 @pytest.mark.xdist_group("hierarchical")
 def test_paired_m_at_snr_10_is_small_where_the_map_is_biased(key):
     """Paired +g / -g on the same 64 intrinsic shapes with the same (and antithetic) noise at

@@ -152,7 +152,7 @@ def galaxy_case():
     return dict(e=e, st=st, kw=kw, fit=fit, nuts=nuts, lis=lis)
 
 
-@pytest.mark.slow  # a long statistical run, in `-m slow` (issue 34: the default run stays under 8 min)
+@pytest.mark.slow  # a long statistical run: in `-m slow`, out of the default run
 @pytest.mark.xdist_group("galaxy_nuts")  # one worker builds galaxy_case and compiles the NUTS runner once
 def test_galaxy_laplace_is_agrees_with_nuts(galaxy_case):
     nuts, lis = galaxy_case["nuts"], galaxy_case["lis"]
@@ -170,7 +170,7 @@ def test_galaxy_laplace_is_agrees_with_nuts(galaxy_case):
     assert np.all(np.abs(sd_n[trusted] / sd_i[trusted] - 1) < 0.15)
 
 
-@pytest.mark.slow  # a long statistical run, in `-m slow` (issue 34: the default run stays under 8 min)
+@pytest.mark.slow  # a long statistical run: in `-m slow`, out of the default run
 @pytest.mark.xdist_group("galaxy_nuts")
 def test_map_matches_the_posterior_mode_and_the_check_can_fail(galaxy_case):
     c = galaxy_case

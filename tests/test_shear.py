@@ -392,7 +392,7 @@ def example():
     return _load("shear_bias")
 
 
-@pytest.mark.slow  # a long statistical run, in `-m slow` (issue 34: the default run stays under 8 min)
+@pytest.mark.slow  # a long statistical run: in `-m slow`, out of the default run
 @pytest.mark.xdist_group("shear_example")  # one worker: the example's fit programs traced once
 def test_example_ring_mle_measured_m_matches_prediction(example):
     """The example's ring test (ν = 40, MLE): measured m11 (noise part) within 2σ of the prediction."""
