@@ -173,7 +173,8 @@ def _eval_serialised(jaxpr: jex.Jaxpr, consts: Any, args: Any) -> list:
             ans = eqn.primitive.bind(*invals, **eqn.primitive.get_bind_params(params))
         outs = list(ans) if eqn.primitive.multiple_results else [ans]
         if lapack:
-            token = _token(outs) if any(_is_float_array(o) for o in outs) else token
+            new_token = _token(outs)
+            token = token if new_token is None else new_token
         env.update(zip(eqn.outvars, outs))
     return [read(v) for v in jaxpr.outvars]
 
@@ -240,7 +241,8 @@ def jit(fun: Callable | None = None, **jit_kwargs: Any) -> Callable:
                 # a program with LAPACK calls (or not yet traced): executed alone, to the end
                 with _LAPACK_EXECUTION:
                     out = jax.block_until_ready(compiled(*args, **kwargs))
-                traced.append(True)
+                if not traced:
+                    traced.append(True)
                 return out
             return compiled(*args, **kwargs)
         except ValueError as err:  # called with constants while an outer function is traced
