@@ -56,6 +56,7 @@ nav:
   - Beyond the paper: beyond_paper.md
   - Running on a survey: survey.md
   - Performance log: performance.md
+  - Architecture: architecture.md
   - API reference:
       - api/index.md
       - api/render.md

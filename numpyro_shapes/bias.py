@@ -76,7 +76,7 @@ from ._xla import jit
 from .distributions import UniformDisk
 from .expansion import SPAN_ORDER, expected_mode_series, n_distinct_multi_indices
 from .errors import ShapesValueError, check_integer, check_positive, require_x64
-from .fit import MapFit, _fit_with, _freeze, _split_distributions, fit_map, gaussian_observation, map_chunks
+from .fit import MapFit, _fit_with, _freeze, _Ref, _split_distributions, fit_map, gaussian_observation, map_chunks
 from .models import FREE_CHOICES
 from .render import gaussian_continuum
 
@@ -799,8 +799,7 @@ class Corrected(NamedTuple):
     second: SecondOrderTerms | None = None
 
 
-def _check_order(order: int, k: int) -> None:
-    del k
+def _check_order(order: int) -> None:
     if order not in (1, 2):
         raise ShapesValueError(f"order must be 1 or 2, got {order!r}")
 
@@ -824,7 +823,7 @@ def _terms_runner(spec, order: int):
     (on the model and the values of its arguments), so repeated ``correct`` calls on catalogues
     of the same model reuse one compilation."""
     traced, static = _split_distributions(spec.model_kwargs)
-    key = (id(spec.model), _freeze(static), tuple(sorted(traced)), spec.names, spec.shapes, int(order))
+    key = (_Ref(spec.model), _freeze(static), tuple(sorted(traced)), spec.names, spec.shapes, int(order))
     if key not in _TERM_RUNNERS:
         template = {n: jnp.zeros(s) for n, s in zip(spec.names, spec.shapes)}
         _, unravel = ravel_pytree(template)
@@ -883,7 +882,7 @@ def correct(fit: MapFit, order: int = 1) -> Corrected:
         ShapesPrecisionError: x64 is off.
     """
     require_x64("correct")
-    _check_order(order, fit.flat.shape[-1])
+    _check_order(order)
     terms = _batched_terms(fit.spec, fit.flat, fit.noise_sigma, order)
     if order == 1:
         b, p, second = terms.first_order, terms.prior, None
@@ -1054,7 +1053,7 @@ def correct_global(fit: MapFit, truth: jax.Array | None = None, *, order: int = 
         :class:`GlobalCorrected`.
     """
     require_x64("correct_global")
-    _check_order(order, fit.flat.shape[-1])
+    _check_order(order)
     valid = np.asarray(fit.converged)
     if not valid.any():
         raise ShapesValueError("fit has no converged galaxy to average")

@@ -42,7 +42,7 @@ from numpyro.infer.util import log_density
 from ._autodiff import value_grad_hessian
 from ._xla import jit
 from .errors import ShapesShapeError, ShapesValueError, check_positive, require_x64
-from .fit import FitStatus, MapFit, _abstract_sites, _freeze, fit_map, map_chunks
+from .fit import FitSpec, FitStatus, MapFit, _abstract_sites, _freeze, _Ref, default_threads, fit_map, map_chunks
 
 __all__ = [
     "METHODS",
@@ -77,6 +77,7 @@ class _Flat(NamedTuple):
     transforms: dict
     supports: dict
     unravel: Callable
+    flat_names: tuple  # :attr:`FitSpec.flat_names` of this layout, e.g. ("e[0]", "e[1]", "size")
 
 
 def _mean_and_se(x) -> tuple[float, float]:
@@ -96,7 +97,8 @@ def _flat_model(model, kwargs, image, noise_sigma) -> _Flat:
     shapes = tuple(tuple(values[k].shape) for k in names)
     _, unravel = ravel_pytree({k: jnp.zeros(shape) for k, shape in zip(names, shapes)})
     supports = {k: supports[k] for k in names}
-    return _Flat(names, shapes, {k: biject_to(supports[k]) for k in names}, supports, unravel)
+    flat_names = FitSpec(model=model, model_kwargs=dict(kwargs), names=names, shapes=shapes).flat_names
+    return _Flat(names, shapes, {k: biject_to(supports[k]) for k in names}, supports, unravel, flat_names)
 
 
 def _log_density_fn(model, kwargs, flat: _Flat):
@@ -270,14 +272,6 @@ def _posterior_dataset(flat: _Flat, t: np.ndarray, attrs: dict):
             coords[d] = _LABELS.get(name, list(range(arr.shape[3 + j])))
         data[name] = (dims, arr)
     return xr.Dataset(data, coords=coords, attrs=attrs)
-
-
-def _flat_names(flat: _Flat) -> list:
-    out = []
-    for n, s in zip(flat.names, flat.shapes):
-        k = int(np.prod(s)) if s else 1
-        out += [n] if not s else [f"{n}[{i}]" for i in range(k)]
-    return out
 
 
 def _rhat_ess(t: np.ndarray, names: list):
@@ -509,8 +503,8 @@ def sample(
         raise ShapesShapeError(f"fit has {fit.flat.shape[0]} galaxies but images has {n}")
     sig = fit.noise_sigma
     flat = _flat_model(model, model_kwargs, imgs[0], sig[0])
-    if _flat_names(flat) != list(fit.spec.flat_names):
-        raise ShapesValueError(f"fit parameters {fit.spec.flat_names} do not match the model's {tuple(_flat_names(flat))}")
+    if flat.flat_names != tuple(fit.spec.flat_names):
+        raise ShapesValueError(f"fit parameters {fit.spec.flat_names} do not match the model's {flat.flat_names}")
     if method == "nuts":
         settings = dict(
             num_warmup=int(num_warmup), num_samples=int(num_samples), num_chains=int(num_chains),
@@ -521,15 +515,17 @@ def sample(
         settings = dict(num_draws=int(num_draws), df=float(df), scale=float(scale))
     run = _sampler(method, model, model_kwargs, settings, flat)
     bs = 32 if batch_size is None else int(batch_size)
-    # Chunks run from two threads, as fit_map's do (docs/posterior.md). On jaxlib 0.10/0.11 the
-    # sampler's batched LAPACK calls are chained inside its program (_xla.serialise_lapack), so
-    # the two threads' programs cannot deadlock the CPU runtime's pool.
-    threads = 2
-    out = map_chunks(lambda *a: run(*a, key), (imgs, sig, fit.flat, fit.hessian, jnp.arange(n)), bs, threads=threads)
+    # Chunks run from default_threads() threads, as fit_map's do (docs/posterior.md). On jaxlib
+    # 0.10/0.11 the sampler's batched LAPACK calls are chained inside its program
+    # (_xla.serialise_lapack), so the threads' programs cannot deadlock the CPU runtime's pool.
+    out = map_chunks(lambda *a: run(*a, key), (imgs, sig, fit.flat, fit.hessian, jnp.arange(n)), bs, threads=default_threads())
     out = {k: np.asarray(v) for k, v in out.items()}
     return _assemble(method, flat, fit, out, r_hat_max=r_hat_max, ess_min=ess_min, k_max=k_max, num_chains=int(num_chains), model_kwargs=model_kwargs)
 
 
+#: Compiled samplers by (method, model, arguments, settings); the oldest goes when
+#: :data:`_MAX_RUNNERS` are held. The key holds the model itself (``fit.runners._Ref``: by
+#: identity, a strong reference), so no new model can take a dropped one's ``id`` and its program.
 _RUNNERS: dict = {}
 _MAX_RUNNERS = 16
 
@@ -537,7 +533,7 @@ _MAX_RUNNERS = 16
 def _sampler(method: str, model, kwargs: dict, settings: dict, flat: _Flat):
     """The jitted sampler over a chunk of galaxies, cached on the model, its arguments and the
     settings (so repeated calls and every chunk of a catalogue share one compilation)."""
-    cache_key = (method, id(model), _freeze(kwargs), _freeze(settings))
+    cache_key = (method, _Ref(model), _freeze(kwargs), _freeze(settings))
     if cache_key not in _RUNNERS:
         lp_fn = _log_density_fn(model, kwargs, flat)
         if method == "nuts":
@@ -550,14 +546,14 @@ def _sampler(method: str, model, kwargs: dict, settings: dict, flat: _Flat):
 
         if len(_RUNNERS) >= _MAX_RUNNERS:
             _RUNNERS.pop(next(iter(_RUNNERS)))
-        _RUNNERS[cache_key] = (model, jit(jax.vmap(per_galaxy, in_axes=(0, 0, 0, 0, 0, None))))
-    return _RUNNERS[cache_key][1]
+        _RUNNERS[cache_key] = jit(jax.vmap(per_galaxy, in_axes=(0, 0, 0, 0, 0, None)))
+    return _RUNNERS[cache_key]
 
 
 def _assemble(method, flat, fit, out, *, r_hat_max, ess_min, k_max, num_chains, model_kwargs):
     import xarray as xr
 
-    names = _flat_names(flat)
+    names = list(flat.flat_names)
     attrs = {"method": method, "sites": list(flat.names), "param_names": names}
     if "e_fixed" in model_kwargs:
         attrs["e_fixed"] = [float(x) for x in np.asarray(model_kwargs["e_fixed"], dtype=float)]

@@ -1,0 +1,207 @@
+r"""One chunk of stamps fitted: MAP and/or MLE, first-order correction, S/N and Laplace errors.
+
+:func:`fit_chunk` runs :func:`~numpyro_shapes.fit.fit_map` and
+:func:`~numpyro_shapes.bias.correct` (``order=1``),
+
+$$
+\hat\theta^{(1)} = \hat\theta - b^{(1)}(\hat\theta) - F^{-1}\nabla\log p_\text{prior}(\hat\theta),
+$$
+
+on rows ``[start, stop)`` of a source and returns the output columns. The Laplace errors are
+$\sqrt{\mathrm{diag}\,H^{-1}}$ of the Hessian of $-\log p$ at the mode, the model S/N is
+$\sqrt{\sum_i \mu_i(\hat\theta)^2/\sigma_i^2}$.
+"""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+
+from .._xla import jit
+from ..errors import require_x64
+from ..fit import FitStatus
+from .config import _STATUS_WIDTH, _STEM_ORDER, _STEMS, CatalogueConfig, _config_json, _flat_names
+from .sources import StampSource
+
+#: Fixed ``galaxy_model`` arguments by (configuration, estimator), built once per process.
+_KWARGS: dict = {}
+
+
+def _model_kwargs(config: CatalogueConfig, estimator: str) -> dict:
+    """Fixed ``galaxy_model`` arguments of an estimator, built once per process and reused
+    (the fit and bias runners are cached on them: one compilation per configuration)."""
+    key = (json.dumps(_config_json(config), sort_keys=True), estimator)
+    if key not in _KWARGS:
+        import numpyro.distributions as dist
+        from numpyro.distributions import constraints
+
+        from ..distributions import EllipticityPrior
+
+        free = set(config.free)
+        kw: dict = {"prior": EllipticityPrior(config.sigma_e) if estimator == "map" else None}
+        kw["size"] = dist.ImproperUniform(constraints.positive, (), ()) if "size" in free else float(config.size)
+        if "flux" in free:
+            kw["flux"] = dist.ImproperUniform(constraints.positive, (), ())
+        elif config.flux is not None:
+            kw["flux"] = float(config.flux)
+        else:
+            kw["peak"] = float(config.peak)
+        if "centroid" in free:
+            kw["centroid"] = dist.ImproperUniform(constraints.real, (), (2,))
+        _KWARGS[key] = kw
+    return _KWARGS[key]
+
+
+def _reference_setup(config: CatalogueConfig, stamp_shape):
+    """The S/N reference galaxy: the configured size and brightness at ``e = (0.3, 0)``."""
+    from ..sims import Setup
+
+    e_ref = (0.3, 0.0)
+    peak = config.peak if config.flux is None else config.flux / (np.pi * config.size**2 * np.sqrt(1.0 - 0.09))
+    return Setup(shape=tuple(int(v) for v in stamp_shape), size=config.size, peak=1.0 if peak is None else float(peak), e_ref=e_ref)
+
+
+#: Compiled model-S/N programs by model and fixed arguments.
+_SNR_RUNNERS: dict = {}
+
+
+def _model_snr(fit) -> np.ndarray:
+    r"""Miller S/N of each fitted model over its own noise, $\sqrt{\sum_i \mu_i(\hat\theta)^2/\sigma_i^2}$."""
+    import jax
+    import jax.numpy as jnp
+    from jax.flatten_util import ravel_pytree
+
+    from ..fit import _freeze, _Ref, gaussian_observation, map_chunks
+
+    spec = fit.spec
+    key = (_Ref(spec.model), _freeze(spec.model_kwargs), spec.names, spec.shapes)
+    if key not in _SNR_RUNNERS:
+        _, unravel = ravel_pytree({n: jnp.zeros(s) for n, s in zip(spec.names, spec.shapes)})
+        kwargs = dict(spec.model_kwargs)
+
+        def one(flat, sig):
+            loc, scale, w, _ = gaussian_observation(spec.model, unravel(flat), "image", noise_sigma=sig, **kwargs)
+            return jnp.sqrt(jnp.sum(w * (loc / scale) ** 2))
+
+        _SNR_RUNNERS[key] = (spec.model, jit(jax.vmap(one)))
+    run = _SNR_RUNNERS[key][1]
+    return np.asarray(map_chunks(run, (jnp.asarray(fit.flat), jnp.asarray(fit.noise_sigma)), int(fit.flat.shape[0])))
+
+
+def _laplace_sd(hessian: np.ndarray) -> np.ndarray:
+    """``sqrt(diag(H^{-1}))`` per row where ``H`` is finite and positive definite, else NaN."""
+    n, k = hessian.shape[0], hessian.shape[-1]
+    out = np.full((n, k), np.nan)
+    ok = np.all(np.isfinite(hessian.reshape(n, -1)), axis=1)
+    if ok.any():
+        w, v = np.linalg.eigh(0.5 * (hessian[ok] + np.swapaxes(hessian[ok], -1, -2)))
+        pd = np.all(w > 0, axis=-1)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            var = np.einsum("nij,nj->ni", v**2, 1.0 / w)
+        sd = np.where(pd[:, None], np.sqrt(np.where(pd[:, None], var, 1.0)), np.nan)
+        out[ok] = sd
+    return out
+
+
+def fit_chunk(source: StampSource, config: CatalogueConfig, start: int, stop: int) -> dict[str, np.ndarray]:
+    """Fit rows ``[start, stop)`` of ``source``: the output columns, ``{name: (m,) array}``.
+
+    A pure function of those rows and ``config`` (one fixed PRNG key, the compiled batch
+    length :func:`~numpyro_shapes.fit.auto_batch_size` of the free parameters and the stamp
+    shape): the same rows give the same bits in any process. A stamp
+    with any non-finite pixel is not fitted: its row gets status ``NON_FINITE``, NaN estimates
+    and ``valid = False`` (it is replaced by another stamp of the chunk inside the compiled
+    batch, so the batch shape, and hence every other row, is unchanged).
+    See :func:`column_descriptions` for the columns.
+
+    Raises:
+        ShapesPrecisionError: x64 is off.
+    """
+    import jax
+
+    from ..bias import correct
+    from ..fit import fit_map
+    from ..models import galaxy_model
+    from ..sims import snr_for_noise_sigma
+
+    require_x64("fit_chunk")
+    chunk = source.read(start, stop)
+    m = chunk.images.shape[0]
+    finite = np.all(np.isfinite(chunk.images.reshape(m, -1)), axis=1)
+    images, sigma = chunk.images, chunk.noise_sigma
+    if not finite.all() and finite.any():
+        j = int(np.flatnonzero(finite)[0])
+        images = np.where(finite[:, None, None], images, images[j])
+        sigma = np.where(finite.reshape((m,) + (1,) * (sigma.ndim - 1)), sigma, sigma[j])
+
+    cols: dict[str, np.ndarray] = {"row": np.arange(start, stop, dtype=np.int64), "id": chunk.ids}
+    per_pixel = source.per_pixel_noise
+    if per_pixel:
+        cols["noise_sigma"] = 1.0 / np.sqrt(np.mean(1.0 / sigma.reshape(m, -1) ** 2, axis=1))
+    else:
+        cols["noise_sigma"] = np.asarray(sigma, dtype=np.float64)
+        cols["snr"] = np.asarray(snr_for_noise_sigma(sigma, _reference_setup(config, source.stamp_shape)))
+    key = jax.random.PRNGKey(config.seed)
+    for est in config.estimators:
+        p = est
+        if finite.any():
+            fit = fit_map(galaxy_model, images, noise_sigma=sigma, method=config.method, batch_size="auto",
+                          key=key, nan_policy="flag", **_model_kwargs(config, est))
+            cor = correct(fit, order=1)
+            names = fit.spec.flat_names
+            flat, hess = np.asarray(fit.flat), np.asarray(fit.hessian)
+            est_c, noise_b, prior_b = np.asarray(cor.estimate), np.asarray(cor.noise), np.asarray(cor.prior)
+            valid = np.asarray(cor.valid) & finite
+            status = np.where(finite, np.asarray(fit.status), FitStatus.NON_FINITE).astype(np.int16)
+            lp, gn, dec = (np.where(finite, np.asarray(a, dtype=np.float64), np.nan) for a in (fit.log_density, fit.grad_norm, fit.decrement))
+            nit = np.where(finite, np.asarray(fit.n_iter), 0).astype(np.int32)
+            snr_m = np.where(finite, _model_snr(fit), np.nan)
+            sd = _laplace_sd(hess)
+            flat = np.where(finite[:, None], flat, np.nan)
+            sd = np.where(finite[:, None], sd, np.nan)
+        else:  # nothing to fit in this chunk
+            names = _flat_names(config)
+            k = len(names)
+            flat = sd = est_c = noise_b = prior_b = np.full((m, k), np.nan)
+            valid = np.zeros(m, bool)
+            status = np.full(m, FitStatus.NON_FINITE, np.int16)
+            lp = gn = dec = snr_m = np.full(m, np.nan)
+            nit = np.zeros(m, np.int32)
+        # corrections exist only for valid fits (a replaced non-finite stamp is not valid)
+        est_c = np.where(valid[:, None], est_c, np.nan)
+        noise_b = np.where(valid[:, None], noise_b, np.nan)
+        prior_b = np.where(valid[:, None], prior_b, np.nan)
+        idx = {_STEMS[nm]: i for i, nm in enumerate(names)}
+        stems = [s for s in _STEM_ORDER if s in idx]
+        for s in stems:
+            cols[f"{p}_{s}"] = flat[:, idx[s]]
+        for s in stems:
+            cols[f"{p}_{s}_err"] = sd[:, idx[s]]
+        for s in stems:
+            cols[f"{p}_{s}_corr"] = est_c[:, idx[s]]
+        for s in stems:
+            cols[f"{p}_{s}_bias"] = noise_b[:, idx[s]]
+        if est == "map":
+            for s in stems:
+                cols[f"{p}_{s}_bias_prior"] = prior_b[:, idx[s]]
+        cols[f"{p}_log_density"] = lp
+        cols[f"{p}_grad_norm"] = gn
+        cols[f"{p}_decrement"] = dec
+        cols[f"{p}_n_iter"] = nit
+        cols[f"{p}_status"] = status
+        cols[f"{p}_status_name"] = np.array([FitStatus(int(s)).name for s in status], dtype=f"U{_STATUS_WIDTH}")
+        cols[f"{p}_valid"] = valid
+        cols[f"{p}_snr_model"] = snr_m
+    if per_pixel:  # S/N of the first estimator's fitted model over the noise maps
+        cols["snr"] = cols[f"{config.estimators[0]}_snr_model"]
+    order = ["row", "id", "snr", "noise_sigma"]
+    out = {k: cols[k] for k in order}
+    out.update({k: v for k, v in cols.items() if k not in order})
+    for c in source.meta_columns:
+        out[_meta_name(c, out)] = chunk.meta[c]
+    return out
+
+
+def _meta_name(c: str, existing) -> str:
+    return f"meta_{c}" if c in existing or c in ("row", "id") else c

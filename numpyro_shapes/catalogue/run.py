@@ -1,0 +1,352 @@
+r"""Running a catalogue: the manifest, resuming, and the serial and Dask runners.
+
+:func:`run_catalogue` cuts the input into chunks of ``chunk_size`` rows, writes a manifest (input
+fingerprint, configuration, versions) into the part folder, computes every chunk whose part file
+is missing (in this process or as Dask tasks: :func:`_run_part`, addressed by its module path
+``numpyro_shapes.catalogue.run._run_part``) and assembles the table.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import sys
+import threading
+import time
+import uuid
+from pathlib import Path
+from typing import Any, Iterator, NamedTuple, Sequence
+
+import numpy as np
+
+from ..errors import ShapesValueError, check_integer, require_x64
+from ..fit import FitStatus
+from .chunk import fit_chunk
+from .config import CatalogueConfig, _config_json, make_config
+from .sources import StampSource, read_stamps
+from .tables import _arrow_table, _assemble, _output_format, _part_name, column_descriptions
+
+#: Hidden test hook: seconds to sleep in every chunk before its part file is written.
+CHUNK_DELAY_ENV = "NUMPYRO_SHAPES_CHUNK_DELAY"
+#: Version of the part-file layout and manifest.
+FORMAT_VERSION = 1
+
+
+# --------------------------------------------------------------------------------------
+# manifest
+# --------------------------------------------------------------------------------------
+
+
+def _versions() -> dict:
+    import jax
+    import jaxlib
+    import numpyro
+
+    from .. import __version__
+
+    return {"numpyro_shapes": __version__, "jax": jax.__version__, "jaxlib": jaxlib.__version__, "numpyro": numpyro.__version__}
+
+
+def _manifest(source: StampSource, config: CatalogueConfig) -> dict:
+    n_chunks = -(-source.n // config.chunk_size)
+    return {
+        "format": FORMAT_VERSION,
+        "input": {"path": source.path, "meta_path": source.meta_path, **source.fingerprint()},
+        "layout": {"n": source.n, "stamp_shape": list(source.stamp_shape), "noise": source.noise,
+                   "noise_layout": source.noise_layout, "meta_columns": list(source.meta_columns), "has_id": source.has_id},
+        "config": _config_json(config),
+        "n_chunks": n_chunks,
+        "versions": _versions(),
+    }
+
+
+def _manifest_diff(old: dict, new: dict) -> list[str]:
+    out = []
+    if old.get("format") != new["format"]:
+        out.append(f"part format {old.get('format')} -> {new['format']}")
+    oi, ni = old.get("input", {}), new["input"]
+    for k in ("data", "meta"):
+        if (oi.get(k) or {}).get("sha256") != (ni.get(k) or {}).get("sha256") or (oi.get(k) or {}).get("size") != (ni.get(k) or {}).get("size"):
+            out.append(f"{'input' if k == 'data' else 'metadata'} file content differs ({oi.get('path') if k == 'data' else oi.get('meta_path')} -> {ni['path'] if k == 'data' else ni.get('meta_path')})")
+    for section in ("layout", "config", "versions"):
+        o, n = old.get(section, {}), new[section]
+        for k in n:
+            if o.get(k) != n[k]:
+                out.append(f"{section}.{k}: {o.get(k)!r} -> {n[k]!r}")
+    return out
+
+
+def _write_json(path: Path, obj: dict) -> None:
+    tmp = path.with_name(f".tmp-{path.name}-{os.getpid()}-{uuid.uuid4().hex}")
+    tmp.write_text(json.dumps(obj, indent=1, sort_keys=True))
+    os.replace(tmp, path)
+
+
+# --------------------------------------------------------------------------------------
+# one chunk to one part file
+# --------------------------------------------------------------------------------------
+
+
+#: One fit at a time per process: NumPyro's effect-handler stack is a process-wide global, so
+#: two threads tracing the model at once corrupt each other's traces (multi-threaded Dask
+#: workers therefore run their chunks one after another; use one thread per worker process).
+_FIT_LOCK = threading.Lock()
+
+
+def _run_part(task: dict) -> dict:
+    """Compute one chunk and write its part file atomically (runs in-process or on a Dask worker)."""
+    import jax
+
+    if task.get("enable_x64"):
+        jax.config.update("jax_enable_x64", True)
+    if task.get("compile_cache"):
+        jax.config.update("jax_compilation_cache_dir", task["compile_cache"])
+        jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
+        jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
+    import pyarrow.parquet as pq
+
+    c, start, stop = task["chunk"], task["start"], task["stop"]
+    config = CatalogueConfig(**{**task["config"], "estimators": tuple(task["config"]["estimators"]), "free": tuple(task["config"]["free"])})
+    with _FIT_LOCK:
+        t0 = time.perf_counter()
+        cols = fit_chunk(task["source"], config, start, stop)
+        table = _arrow_table(cols)
+        seconds = time.perf_counter() - t0
+    delay = float(os.environ.get(CHUNK_DELAY_ENV, "0") or 0)
+    if delay > 0:
+        time.sleep(delay)
+    parts = Path(task["parts"])
+    tmp = parts / f".tmp-{_part_name(c)}-{os.getpid()}-{uuid.uuid4().hex}"
+    pq.write_table(table, tmp)
+    os.replace(tmp, parts / _part_name(c))
+    counts = {est: {s.name: int(np.sum(cols[f"{est}_status"] == s.value)) for s in FitStatus} for est in config.estimators}
+    return {"chunk": c, "rows": stop - start, "seconds": seconds, "pid": os.getpid(), "status": counts}
+
+
+# --------------------------------------------------------------------------------------
+# the runner
+# --------------------------------------------------------------------------------------
+
+
+class CatalogueSummary(NamedTuple):
+    """What :func:`run_catalogue` did.
+
+    Attributes:
+        output: the table written.
+        n_objects: rows in the table (= objects in the input).
+        n_chunks: chunks of the run.
+        chunks_computed: chunks computed by this call.
+        chunks_reused: chunks found complete from an earlier (interrupted) call.
+        status_counts: ``{estimator: {FitStatus name: count}}`` over the whole table.
+        wall_s: wall time of this call.
+        fit_rate: objects per second of wall time over the chunks computed by this call.
+        parts: the part-file folder (``None`` once removed).
+    """
+
+    output: Path
+    n_objects: int
+    n_chunks: int
+    chunks_computed: int
+    chunks_reused: int
+    status_counts: dict
+    wall_s: float
+    fit_rate: float
+    parts: Path | None
+
+
+def _looks_like_parts(d: Path) -> bool:
+    return all(f.name == "manifest.json" or f.name == "log.jsonl" or f.name.startswith(("part-", ".tmp-")) for f in d.iterdir())
+
+
+def run_catalogue(
+    input: str | os.PathLike,
+    output: str | os.PathLike,
+    *,
+    meta: str | os.PathLike | None = None,
+    estimators: str | Sequence[str] = ("map", "mle"),
+    free: str | Sequence[str] = ("e",),
+    sigma_e: float = 0.3,
+    size: float = 1.2,
+    peak: float | None = None,
+    flux: float | None = None,
+    method: str = "fast",
+    chunk_size: int = 1024,
+    seed: int = 0,
+    scheduler: Any = None,
+    dask_workers: int | None = None,
+    resume: bool = True,
+    overwrite: bool = False,
+    keep_parts: bool = False,
+    parts_dir: str | os.PathLike | None = None,
+    compile_cache: str | os.PathLike | None = None,
+    progress: bool | None = True,
+) -> CatalogueSummary:
+    """Fit every stamp of ``input`` and write one row per object to ``output``.
+
+    Args:
+        input: stamp file (see :func:`read_stamps`).
+        output: table to write: ``.parquet`` (pyarrow) or ``.fits`` (binary table ``CATALOGUE``).
+        meta: optional per-object metadata table (see :func:`read_stamps`).
+        estimators: ``"map"``, ``"mle"`` or both (comma-separated or a sequence).
+        free: free parameters, ``"e"`` plus any of ``size``, ``flux``, ``centroid`` (flat priors).
+        sigma_e: the MAP prior's width.
+        size: fixed scale length (and the S/N reference's).
+        peak: fixed peak surface brightness $I_0$ (default 1 unless ``flux`` is given).
+        flux: fixed total flux instead of ``peak``.
+        method: ``"fast"`` (default; robust fallback for every non-converged fit) or ``"robust"``.
+        chunk_size: rows per chunk: the unit of work, of resumption and of memory.
+        seed: seed of the fixed PRNG key.
+        scheduler: a ``dask.distributed`` scheduler address or ``Client``: run the chunks there.
+        dask_workers: start a local Dask cluster of this many single-threaded worker processes.
+        resume: reuse the part files of an interrupted run with the same manifest.
+        overwrite: remove an existing output and part folder first.
+        keep_parts: keep the part folder after the table is assembled.
+        parts_dir: part folder (default ``<output>.parts``).
+        compile_cache: a JAX persistent compilation cache folder (set in each Dask worker; in
+            this process only if nothing has been compiled yet).
+        progress: show a progress bar (``None``: only on a terminal).
+
+    Returns:
+        :class:`CatalogueSummary`.
+
+    Raises:
+        ShapesValueError / ShapesShapeError: bad input (see :func:`read_stamps`), bad options,
+            an existing output without ``overwrite``, or part files of a different input or
+            configuration.
+        ShapesPrecisionError: an in-process run with x64 off.
+    """
+    t_start = time.perf_counter()
+    config = make_config(estimators=estimators, free=free, sigma_e=sigma_e, size=size, peak=peak, flux=flux,
+                         method=method, chunk_size=chunk_size, seed=seed)
+    output = Path(output)
+    _output_format(output)
+    source = read_stamps(input, meta=meta)
+    distributed = scheduler is not None or dask_workers is not None
+    if scheduler is not None and dask_workers is not None:
+        raise ShapesValueError("give at most one of scheduler (an existing cluster) and dask_workers (a local cluster)")
+    if dask_workers is not None:
+        check_integer("dask_workers", dask_workers, minimum=1)
+    if not distributed:
+        require_x64("run_catalogue")
+    parts = Path(parts_dir) if parts_dir is not None else output.with_name(output.name + ".parts")
+
+    if overwrite:
+        if output.exists():
+            output.unlink()
+        if parts.exists():
+            if not _looks_like_parts(parts):
+                raise ShapesValueError(f"parts_dir {str(parts)!r} holds files that are not catalogue parts; not removing it")
+            shutil.rmtree(parts)
+    manifest = _manifest(source, config)
+    mpath = parts / "manifest.json"
+    if parts.exists() and mpath.exists():
+        if not resume:
+            raise ShapesValueError(f"{str(parts)!r} holds parts of an earlier run; pass resume=True (default) to finish it or overwrite=True (--overwrite) to start again")
+        old = json.loads(mpath.read_text())
+        diff = _manifest_diff(old, manifest)
+        if diff:
+            raise ShapesValueError(
+                f"refusing to resume into {str(parts)!r}: its parts were made from a different input or configuration ("
+                + "; ".join(diff) + "). Use the same input and options, or overwrite=True (--overwrite) to start again"
+            )
+    else:
+        if output.exists():
+            raise ShapesValueError(f"output {str(output)!r} exists; pass overwrite=True (--overwrite) to replace it")
+        parts.mkdir(parents=True, exist_ok=True)
+        if not _looks_like_parts(parts):
+            raise ShapesValueError(f"parts_dir {str(parts)!r} is not empty and holds no manifest; choose another folder")
+        _write_json(mpath, manifest)
+    for f in parts.glob(".tmp-*"):  # leftovers of a killed run
+        f.unlink(missing_ok=True)
+
+    n, cs, n_chunks = source.n, config.chunk_size, manifest["n_chunks"]
+    # a part file exists only once complete (os.replace); its rows are checked at assembly
+    present = {e.name for e in os.scandir(parts) if e.name.startswith("part-")}
+    todo = [c for c in range(n_chunks) if _part_name(c) not in present]
+    del present
+    reused = n_chunks - len(todo)
+    todo_rows = sum(min(n, (c + 1) * cs) - c * cs for c in todo)
+    cache = str(Path(compile_cache).resolve()) if compile_cache is not None else None
+    if cache is not None and not distributed:
+        import jax
+
+        jax.config.update("jax_compilation_cache_dir", cache)
+        jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
+        jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
+    base = {"source": source, "config": _config_json(config), "parts": str(parts.resolve()),
+            "enable_x64": distributed, "compile_cache": cache if distributed else None}
+    tasks = ({**base, "chunk": c, "start": c * cs, "stop": min(n, (c + 1) * cs)} for c in todo)  # lazy: 10^6 chunks are fine
+
+    t_fit = time.perf_counter()
+    show = (sys.stderr.isatty() if progress is None else bool(progress))
+    from tqdm.auto import tqdm
+
+    bar = tqdm(total=n, initial=n - todo_rows, unit="gal", disable=not show, desc="fit", smoothing=0.1)
+    try:
+        with open(parts / "log.jsonl", "a") as log:
+            runner = _run_dask(tasks, scheduler, dask_workers) if distributed else _run_serial(tasks)
+            for res in runner:
+                log.write(json.dumps({k: res[k] for k in ("chunk", "rows", "seconds", "pid")}) + "\n")
+                log.flush()
+                bar.update(res["rows"])
+    finally:
+        bar.close()
+    fit_s = time.perf_counter() - t_fit
+
+    meta_json = {k: manifest[k] for k in ("config", "versions", "input")}
+    descriptions = column_descriptions(config, per_pixel_noise=source.per_pixel_noise)
+    counts = _assemble(parts, output, n_chunks, cs, n, meta_json, descriptions)
+    kept = parts
+    if not keep_parts:
+        shutil.rmtree(parts)
+        kept = None
+    return CatalogueSummary(output, n, n_chunks, len(todo), reused, counts, time.perf_counter() - t_start,
+                            todo_rows / fit_s if todo_rows and fit_s > 0 else float("nan"), kept)
+
+
+def _run_serial(tasks: Iterator[dict]) -> Iterator[dict]:
+    """In-process: one chunk after another (see :data:`_FIT_LOCK`; ``dask_workers`` uses several cores)."""
+    for t in tasks:
+        yield _run_part(t)
+
+
+def _take(it, k: int) -> list:
+    out = []
+    for _ in range(k):
+        try:
+            out.append(next(it))
+        except StopIteration:
+            break
+    return out
+
+
+def _run_dask(tasks: Iterator[dict], scheduler: Any, dask_workers: int | None) -> Iterator[dict]:
+    """On a Dask cluster: a sliding window of twice the cluster's threads in flight."""
+    try:
+        from distributed import Client, LocalCluster, as_completed
+    except ImportError:
+        raise ShapesValueError("scheduler/dask_workers need dask.distributed (pip install 'dask[distributed]')") from None
+    cluster = None
+    if scheduler is None:
+        cluster = LocalCluster(n_workers=int(dask_workers), threads_per_worker=1, processes=True, dashboard_address=None)
+        client, own = Client(cluster), True
+    elif isinstance(scheduler, str):
+        client, own = Client(scheduler), True
+    else:
+        client, own = scheduler, False
+    try:
+        window = max(2, 2 * sum(client.nthreads().values()))
+        it = iter(tasks)
+        ac = as_completed([client.submit(_run_part, t, pure=False, key=f"numpyro-shapes-part-{t['chunk']}-{uuid.uuid4().hex[:8]}") for t in _take(it, window)])
+        for fut in ac:
+            res = fut.result()
+            fut.release()
+            yield res
+            for t in _take(it, 1):
+                ac.add(client.submit(_run_part, t, pure=False, key=f"numpyro-shapes-part-{t['chunk']}-{uuid.uuid4().hex[:8]}"))
+    finally:
+        if own:
+            client.close()
+        if cluster is not None:
+            cluster.close()

@@ -1,0 +1,311 @@
+"""The public entry point :func:`fit_map`: argument checks, the fast passes with their refits
+and robust fallback, or the robust path, each run chunk by chunk through a cached compiled
+runner, and the assembly of the :class:`~numpyro_shapes.fit.MapFit`."""
+
+from __future__ import annotations
+
+import inspect
+from typing import Any, Callable, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from ..errors import ShapesShapeError, ShapesValueError, check_image, check_integer, check_positive, require_x64
+from .chunks import _FALLBACK_CHUNK, _REFIT_CHUNK, _run_chunks, _set_rows, auto_batch_size
+from .fast import FastSettings
+from .problem import _spec_of
+from .results import FitStatus, MapFit
+from .robust import RobustSettings
+from .runners import _check_fixed_scale, _runner
+
+
+def fit_map(
+    model: Callable,
+    images: jax.Array,
+    *,
+    noise_sigma: jax.Array,
+    radii: tuple[float, ...] = (0.25, 0.5, 0.75, 0.9, 0.97),
+    n_angles: int = 8,
+    n_starts: int = 3,
+    maxiter: int = 50,
+    gtol: float = 1e-5,
+    newton_steps: int | None = None,
+    tol: float = 1e-16,
+    boundary: float = 1e-3,
+    edge_radii: tuple[float, ...] = (0.99, 0.995, 0.999),
+    batch_size: int | str = "auto",
+    key: jax.Array | None = None,
+    nan_policy: str = "raise",
+    method: str = "robust",
+    iterations: int | None = None,
+    exact_steps: int = 3,
+    quick: tuple[int, int] | str | None = "auto",
+    fallback: bool = True,
+    coarse_kwargs: dict | str | None = "auto",
+    **model_kwargs: Any,
+) -> MapFit:
+    r"""Mode of the posterior (or likelihood) of ``model`` for one stamp or a batch.
+
+    Args:
+        model: a NumPyro model taking ``image`` and ``noise_sigma`` keywords with an observed
+            site ``image`` (e.g. :func:`~numpyro_shapes.models.galaxy_model`).
+        images: ``(ny, nx)`` or ``(n, ny, nx)``.
+        noise_sigma: pixel noise: a scalar, ``(n,)`` per galaxy, a ``(ny, nx)`` map, or
+            ``(n, ny, nx)`` maps.
+        radii: radii of the polar grid of candidate ellipticities (1-D models: ``±radii``).
+        n_angles: angles per radius of that grid.
+        n_starts: BFGS runs per galaxy, from the best candidates (the log density is
+            evaluated at every candidate: the adaptive-moments estimate, ``e = 0`` and the grid).
+        maxiter: BFGS iteration limit per start.
+        gtol: BFGS gradient tolerance (the basin only; Newton steps give the precision).
+        newton_steps: Newton polishing steps after BFGS (default 6 for up to two free
+            parameters, else 12).
+        tol: convergence threshold on the Newton decrement ``λ²`` (posterior-width units).
+        boundary: a fit with ``1 - |e| < boundary`` is flagged ``ON_BOUNDARY``.
+        edge_radii: ellipticity moduli probed (16 angles each) after the fit: if the density
+            there beats the mode found, the supremum is at the edge and the galaxy is flagged
+            ``ON_BOUNDARY`` (``()`` switches the probe off).
+        batch_size: galaxies per compiled chunk (bounds memory for large catalogues), or
+            ``"auto"`` (default): :func:`auto_batch_size` of the number of free parameters and
+            pixels, 512 for the paper's 2-free 10 x 10 stamps and 128 with 6 free. Chunks run
+            on :func:`~numpyro_shapes.fit.chunks.default_threads` threads; the fastest chunk is the one whose derivative arrays (their size
+            grows with free parameters x pixels) stay in cache (``docs/api/fit.md``).
+        key: PRNG key for the median initialisation of non-ellipticity sites.
+        nan_policy: ``"raise"`` (default) rejects NaN/inf pixels with a typed error;
+            ``"flag"`` fits every stamp and flags those galaxies ``NON_FINITE``, leaving the
+            rest of the batch untouched.
+        method: ``"robust"`` (default): the candidate grid, NumPyro BFGS from the best
+            ``n_starts``, Newton polish and the edge probe, for any model. ``"fast"``: for a
+            Gaussian observation site with a fixed noise scale only: two starts (moments,
+            round), ``iterations`` Levenberg–Marquardt steps on forward-mode Jacobians (the
+            last ``exact_steps`` with the exact Hessian) and the same diagnosis (no grid, no
+            edge probe); about ten times faster, meant for large catalogues at S/N ≳ 15.
+        iterations: steps of ``method="fast"`` (default 8 for up to two free parameters,
+            else 16), the last ``exact_steps`` of them with the exact Hessian.
+        exact_steps: exact-Hessian (Newton) steps at the end of ``method="fast"``.
+        quick: ``(iterations, exact_steps)`` of a shorter first pass of ``method="fast"``:
+            every galaxy is fitted with it first and only those it leaves short of
+            ``CONVERGED`` (the same test, ``λ² < tol`` at the exact Hessian) are fitted again,
+            from their starts, with ``iterations`` and ``exact_steps``. ``"auto"`` (default):
+            ``(5, 2)`` for up to two free parameters, else ``(8, 2)``; ``None``: one pass.
+            The refits run in chunks of ``min(batch_size, 256)`` whatever their number, so
+            they add one compilation, not one per count.
+        fallback: with ``method="fast"``, refit every galaxy that did not converge with
+            ``method="robust"`` (so the flags are the robust path's).
+        coarse_kwargs: with ``method="fast"``, model arguments that override ``model_kwargs``
+            in the Gauss–Newton steps, for a cheaper model far from the mode (e.g.
+            ``{"quad_order": 4}`` for :func:`~numpyro_shapes.models.galaxy_model`), and in
+            the residual-curvature term $\sum_p w_p r_p\,\partial^2\mu_p$ of the exact
+            steps (their objective, gradient and Gauss–Newton term are the model's as given).
+            The diagnosis uses the model as given, so the mode, its Hessian and its status
+            are the model's own. ``"auto"`` (default): the model's own
+            ``coarse_kwargs`` attribute (``galaxy_model`` has ``{"quad_order": 4}``), unless
+            ``model_kwargs`` sets any of those arguments itself, ``method`` is not ``"fast"``
+            or ``exact_steps`` is 0; ``None``: no coarse steps.
+        **model_kwargs: fixed arguments of ``model`` (``flux=``, ``prior=``, ``free=``, ...).
+
+    Returns:
+        :class:`MapFit` with a leading galaxy axis (length 1 for a single stamp).
+
+    Raises:
+        ShapesPrecisionError: x64 is off.
+        ShapesValueError / ShapesShapeError: bad images or ``noise_sigma``.
+    """
+    args = dict(locals())
+    model, images, noise_sigma, model_kwargs = (args.pop(k) for k in ("model", "images", "noise_sigma", "model_kwargs"))
+    return _fit_map(None, model, images, noise_sigma, model_kwargs, FitOptions(**args)).fit
+
+
+class FitOptions(NamedTuple):
+    """:func:`fit_map`'s options as given, with its defaults applied: every argument but the
+    model, the data and the model's own arguments (the same names and meanings)."""
+
+    radii: tuple
+    n_angles: int
+    n_starts: int
+    maxiter: int
+    gtol: float
+    newton_steps: int | None
+    tol: float
+    boundary: float
+    edge_radii: tuple
+    batch_size: int | str
+    key: jax.Array | None
+    nan_policy: str
+    method: str
+    iterations: int | None
+    exact_steps: int
+    quick: Any
+    fallback: bool
+    coarse_kwargs: Any
+
+
+class FitRun(NamedTuple):
+    """:func:`_fit_map`'s result."""
+
+    fit: MapFit
+    extra: Any  # at_mode's output per galaxy (None without at_mode)
+    fast_rows: np.ndarray  # (n,) bool: rows whose result (and extra) is the fast path's
+
+
+class _Batch(NamedTuple):
+    """The checked inputs of a fit."""
+
+    images: jax.Array  # (n, ny, nx) float64
+    sig: jax.Array  # (n, ny, nx) per-galaxy noise maps, or a shared noise broadcasting to them
+    per_gal: bool  # whether sig has a galaxy axis
+
+
+def _fit_with(at_mode, model, images, *, noise_sigma, **kwargs) -> FitRun:
+    """:func:`_fit_map` with :func:`fit_map`'s arguments and defaults (``kwargs``: its options and the model's)."""
+    bound = inspect.signature(fit_map).bind(model, images, noise_sigma=noise_sigma, **kwargs)
+    bound.apply_defaults()
+    a = dict(bound.arguments)
+    model, images, noise_sigma, model_kwargs = (a.pop(k) for k in ("model", "images", "noise_sigma", "model_kwargs"))
+    return _fit_map(at_mode, model, images, noise_sigma, model_kwargs, FitOptions(**a))
+
+
+def _batch(images, noise_sigma, nan_policy: str) -> _Batch:
+    """Images as ``(n, ny, nx)`` float64 and the noise broadcast against them, checked."""
+    if nan_policy == "raise":
+        shape = check_image("images", images)
+    else:  # non-finite stamps are fitted and come back flagged NON_FINITE
+        shape = tuple(jnp.shape(images))
+        if len(shape) not in (2, 3) or min(shape) == 0:
+            raise ShapesShapeError(f"images must be 2-D or 3-D and non-empty, got shape {shape}")
+    images = jnp.asarray(images, dtype=jnp.float64)
+    if len(shape) == 2:
+        images = images[None]
+    n, ny, nx = images.shape
+    check_positive("noise_sigma", noise_sigma)
+    sig = jnp.asarray(noise_sigma, dtype=jnp.float64)
+    if sig.ndim == 1:
+        if sig.shape[0] != n:
+            raise ShapesShapeError(f"noise_sigma of shape {sig.shape} must have one value per galaxy ({n})")
+        sig = sig[:, None, None]
+    try:
+        sig = jnp.broadcast_to(sig, (n, ny, nx)) if sig.ndim == 3 else sig
+        jnp.broadcast_shapes(sig.shape, (n, ny, nx))
+    except ValueError:
+        raise ShapesShapeError(f"noise_sigma of shape {jnp.shape(noise_sigma)} does not broadcast to images {(n, ny, nx)}") from None
+    return _Batch(images, sig, sig.ndim == 3)
+
+
+def _fit_map(at_mode, model, images, noise_sigma, model_kwargs, opts: FitOptions) -> FitRun:
+    """:func:`fit_map`, plus ``at_mode`` (``method="fast"`` only; see
+    :func:`~numpyro_shapes.fit.fast._fit_one_fast`).
+
+    Returns:
+        FitRun: ``(fit, extra, fast_rows)``: ``extra`` is ``at_mode``'s output per galaxy
+        (``None`` without it) and ``fast_rows`` the ``(n,)`` mask of rows whose result (and
+        ``extra``) is the fast path's; the others were refitted by the robust fallback and
+        their ``extra`` is not theirs.
+    """
+    require_x64("fit_map")
+    method, exact_steps, iterations, coarse_kwargs = opts.method, opts.exact_steps, opts.iterations, opts.coarse_kwargs
+    if method not in ("robust", "fast"):
+        raise ShapesValueError(f"method must be 'robust' or 'fast', got {method!r}")
+    if isinstance(coarse_kwargs, str):
+        coarse_kwargs = _auto_coarse(coarse_kwargs, model, model_kwargs, method, exact_steps)
+    if coarse_kwargs and method != "fast":
+        raise ShapesValueError("coarse_kwargs applies to method='fast' only")
+    if iterations is not None and (int(iterations) < 1 or not 0 <= int(exact_steps) <= int(iterations)):
+        raise ShapesValueError(f"need iterations >= 1 and 0 <= exact_steps <= iterations, got {iterations!r}, {exact_steps!r}")
+    if opts.nan_policy not in ("raise", "flag"):
+        raise ShapesValueError(f"nan_policy must be 'raise' or 'flag', got {opts.nan_policy!r}")
+    images, sig, per_gal = _batch(images, noise_sigma, opts.nan_policy)
+    n, ny, nx = images.shape
+    batch_size = opts.batch_size
+    if not (isinstance(batch_size, str) and batch_size == "auto"):
+        check_integer("batch_size", batch_size, minimum=1, note="or 'auto'")
+    key = jax.random.PRNGKey(0) if opts.key is None else opts.key
+
+    # The first stamp, taken on the host: an eager ``images[0]`` compiles a slice for every new n.
+    image0 = jax.device_put(np.asarray(images)[0])
+    sig0 = jax.device_put(np.asarray(sig)[0]) if per_gal else sig
+    spec = _spec_of(model, model_kwargs, image0, sig0, key)
+    if isinstance(batch_size, str):
+        batch_size = auto_batch_size(len(spec.flat_names), ny * nx)
+    few = len(spec.flat_names) <= 2
+    if iterations is None:
+        iterations = max(8 if few else 16, int(exact_steps))
+    newton_steps = (6 if few else 12) if opts.newton_steps is None else opts.newton_steps
+    robust = RobustSettings(
+        key=key, radii=tuple(float(r) for r in opts.radii), n_angles=int(opts.n_angles), n_starts=int(opts.n_starts),
+        maxiter=int(opts.maxiter), gtol=float(opts.gtol), newton_steps=int(newton_steps), tol=float(opts.tol),
+        boundary=float(opts.boundary), edge_radii=tuple(float(r) for r in opts.edge_radii),
+    )
+    if method == "fast":
+        _check_fixed_scale(model, model_kwargs, image0, sig0, key)
+        coarse = tuple(sorted(dict(coarse_kwargs or {}).items()))
+        if coarse and int(exact_steps) < 1:
+            raise ShapesValueError("coarse_kwargs needs exact_steps >= 1 (the exact steps make the mode the model's own)")
+        fast = FastSettings(key=key, iterations=int(iterations), tol=float(opts.tol), boundary=float(opts.boundary),
+                            exact_steps=int(exact_steps), coarse=coarse, at_mode=at_mode)
+        passes = [fast]
+        q = _quick_schedule(opts.quick, few, int(iterations), int(exact_steps))
+        if q is not None:
+            passes.insert(0, fast._replace(iterations=q[0], exact_steps=q[1], judge_last=False))
+        out, rows = None, np.arange(n)
+        # Rows are gathered and scattered on the host: jnp's ``images[rows]`` and ``.at[rows].set``
+        # would compile a small program for every new count of rows left to refit.
+        host_images, host_sig = np.asarray(images), (np.asarray(sig) if per_gal else None)
+        for settings_k in passes:  # each pass refits, from its starts, what the last left unconverged
+            refit = out is not None  # fixed-length chunks: one compilation however many rows come back
+            imgs, sub = (host_images[rows], host_sig[rows] if per_gal else sig) if refit else (images, sig)
+            bs = min(int(batch_size), _REFIT_CHUNK) if refit else int(batch_size)
+            got = _run_chunks(_runner(model, model_kwargs, settings_k, per_gal), imgs, sub, per_gal, bs, exact=refit)
+            out = got if out is None else _set_rows(out, rows, got)
+            rows = rows[np.asarray(got.fit.status) != FitStatus.CONVERGED]
+            if not rows.size:
+                break
+        out, extra = out.fit, out.at_mode
+        fast_rows = np.ones(n, bool)
+        redo = rows
+        if opts.fallback and redo.size:
+            sub = host_sig[redo] if per_gal else sig
+            bs = min(int(batch_size), _FALLBACK_CHUNK)  # fixed length: one compilation for any count
+            again = _run_chunks(_runner(model, model_kwargs, robust, per_gal), host_images[redo], sub, per_gal, bs, exact=True)
+            out = _set_rows(out, redo, again)
+            fast_rows[redo] = False
+    else:
+        if at_mode is not None:
+            raise ShapesValueError("at_mode needs method='fast'")
+        out = _run_chunks(_runner(model, model_kwargs, robust, per_gal), images, sig, per_gal, int(batch_size))
+        extra, fast_rows = None, np.zeros(n, bool)
+    out = jax.tree_util.tree_map(jax.device_put, out)
+    noise_out = sig if per_gal else jnp.broadcast_to(sig, (n,) + sig.shape)
+    return FitRun(MapFit(**out._asdict(), noise_sigma=noise_out, spec=spec), extra, fast_rows)
+
+
+def _auto_coarse(spec: str, model: Callable, model_kwargs: dict, method: str, exact_steps: Any) -> dict | None:
+    """``coarse_kwargs="auto"``: the model's ``coarse_kwargs`` attribute where it applies, else ``None``."""
+    if spec != "auto":
+        raise ShapesValueError(f"coarse_kwargs must be 'auto', None or a dict of model arguments, got {spec!r}")
+    own = dict(getattr(model, "coarse_kwargs", None) or {})
+    try:
+        exact = int(exact_steps)
+    except (TypeError, ValueError):
+        return None  # the caller's checks report a bad exact_steps
+    if not own or method != "fast" or exact < 1 or any(k in model_kwargs for k in own):
+        return None
+    return own
+
+
+def _quick_schedule(quick, few: bool, iterations: int, exact_steps: int) -> tuple[int, int] | None:
+    """``(iterations, exact_steps)`` of the quick first pass, or ``None`` (no shorter pass to make)."""
+    if isinstance(quick, str):
+        if quick != "auto":
+            raise ShapesValueError(f"quick must be 'auto', None or (iterations, exact_steps), got {quick!r}")
+        quick = (5, 2) if few else (8, 2)
+    if quick is None:
+        return None
+    try:
+        q_it, q_ex = (int(v) for v in quick)
+    except (TypeError, ValueError):
+        raise ShapesValueError(f"quick must be 'auto', None or (iterations, exact_steps), got {quick!r}") from None
+    if q_it < 1 or not 0 <= q_ex <= q_it:
+        raise ShapesValueError(f"quick needs iterations >= 1 and 0 <= exact_steps <= iterations, got {quick!r}")
+    return None if (q_it, q_ex) == (iterations, exact_steps) or q_it > iterations else (q_it, q_ex)
+

@@ -1,0 +1,294 @@
+r"""The fast path of :func:`~numpyro_shapes.fit.fit_map` (``method="fast"``): Levenberg–Marquardt
+on a Gaussian likelihood with a fixed noise scale, then exact Newton steps, a fixed number of
+iterations (no data-dependent loops under ``vmap``)."""
+
+from __future__ import annotations
+
+import math
+from typing import Any, Callable, NamedTuple
+
+import jax
+import jax.numpy as jnp
+from jax.flatten_util import ravel_pytree
+from numpyro import handlers
+from numpyro.distributions import biject_to
+
+from .._autodiff import pruned, value_grad_hessian
+from .._xla import jit
+from .problem import _candidates, _flat_inverse, _latent_sites, gaussian_observation
+from .results import FitStatus, GalaxyFit
+from .status import _status
+
+
+class FastSettings(NamedTuple):
+    """The static settings of one pass of the fast path (:func:`_fit_one_fast`)."""
+
+    key: jax.Array  # seeds the median initialisation of non-ellipticity sites
+    iterations: int  # steps in all
+    tol: float  # convergence threshold on the Newton decrement
+    boundary: float  # 1 - |e| below it: ON_BOUNDARY
+    exact_steps: int = 1  # the last steps, with the exact Hessian
+    coarse: tuple = ()  # (name, value) model arguments of the Gauss-Newton steps
+    at_mode: Callable | None = None  # evaluated at the mode on the diagnosis's derivatives
+    judge_last: bool = True  # judge the last proposed step (False: the quick first pass)
+
+
+class FastFit(NamedTuple):
+    """:func:`_fit_one_fast`'s result: the fit, and ``at_mode``'s output (``None`` without it)."""
+
+    fit: GalaxyFit
+    at_mode: Any = None
+
+
+class _LMState(NamedTuple):
+    """The Levenberg–Marquardt iterate: the accepted point with its objective, gradient and
+    curvature, the damping, and the proposed (not yet judged) point."""
+
+    x_acc: jax.Array
+    f_acc: jax.Array
+    grad: jax.Array
+    curv: jax.Array
+    lam: jax.Array
+    x_try: jax.Array
+
+
+class _Terms(NamedTuple):
+    """Objective, gradient and curvature at a point; with ``derivs``, also the mean's
+    derivatives and the objective before its non-finite guard."""
+
+    f: jax.Array
+    grad: jax.Array
+    curv: jax.Array
+    jac: jax.Array | None = None  # ∂μ_p/∂z_j
+    hess_mu: jax.Array | None = None  # ∂²μ_p/∂z_j∂z_k
+    f_raw: jax.Array | None = None
+
+
+#: Relative slack in the step acceptance test of the fast path: within the quadratic region
+#: of the mode a Newton step changes f by less than its rounding error.
+_F_SLACK = 1e-13
+
+
+def _no_worse(f_new, f_ref):
+    """``f_new`` did not exceed ``f_ref`` by more than its rounding error (a kept step, not progress)."""
+    return f_new <= f_ref + _F_SLACK * jnp.maximum(1.0, jnp.abs(f_ref))
+
+
+def _fit_one_fast(image, noise_sigma, *, model, kwargs, opts: FastSettings) -> FastFit:
+    r"""One galaxy: Levenberg–Marquardt (Gauss–Newton), then exact Newton steps.
+
+    Objective $f(x) = \tfrac12\sum_p w_p\,[d_p - \mu_p(T(x))]^2 - \log p(T(x))$ with
+    $w_p = m_p/\sigma_p^2$ (the negative log posterior up to a constant, no Jacobian of $T$).
+    Each step linearises once in forward mode (``jacfwd``: $k$ tangents through the renderer):
+    $\nabla f = -J^\top W r - \nabla\log p$ and, for the first ``iterations - exact_steps``
+    steps, the Gauss–Newton curvature $H = J^\top W J - \nabla^2\log p$; the last
+    ``exact_steps`` use the exact Hessian, $H - \sum_p w_p r_p\,\partial^2\mu_p$ (nested
+    ``jacfwd``), made positive by taking |eigenvalues|. The step
+    $\delta = -(H + \lambda\,\mathrm{diag} H)^{-1}\nabla f$ is kept if $f$ decreased (judged
+    on the next step's primal, so each step costs one linearisation) and $\lambda$ shrinks or
+    grows tenfold. Fixed length (``lax.scan``): no data-dependent loops under ``vmap``.
+
+    ``opts.coarse`` (``(name, value)`` pairs) overrides model arguments in the Gauss–Newton steps
+    (e.g. a lower quadrature order of the renderer): $\mu$ there is a cheaper approximation
+    $\tilde\mu$, and $f$ is re-evaluated with the model as given before the exact steps. The
+    exact steps then take $f$, $\nabla f$ and $J^\top W J$ from the model as given and only the
+    residual curvature $\sum_p w_p r_p\,\partial^2\tilde\mu_p$ from the cheaper model (its
+    nested ``jacfwd`` is the expensive part). A step with an exact gradient and a curvature
+    good to the approximation's relative error $\epsilon$ still converges to the zero of the
+    exact gradient, at rate $\epsilon$ per step instead of quadratically, which from a
+    Gauss–Newton end point is as fast in practice. The diagnosis uses the model as given
+    throughout, so the mode, its Hessian and its status are those of the model itself.
+
+    Without ``coarse``, the first step's linearisation is done at both starts and the better
+    start is the one with the lower $f$ there (the same choice as comparing $f$ alone, without
+    a separate render of each start).
+
+    ``opts.judge_last=False`` (the quick first pass of :func:`fit_map`): the last proposed step is
+    diagnosed directly, with no separate evaluation of $f$ to judge it; if it did not decrease
+    $f$ the galaxy is reported ``MAX_ITERATIONS`` (and refitted by the caller), so a
+    ``CONVERGED`` result is the same point the judged diagnosis would return.
+
+    ``opts.at_mode(theta_flat, jac, hess_mu, weight, log_prior)``, if given, is evaluated on the
+    diagnosis's own derivatives of the mean at the returned mode (model parameters,
+    $\partial\mu_p/\partial\theta_j$ and $\partial^2\mu_p/\partial\theta_j\partial\theta_k$, no
+    extra pass through the renderer) and its output is returned in :attr:`FastFit.at_mode`.
+    """
+    key, coarse, exact_steps, iterations = opts.key, opts.coarse, opts.exact_steps, opts.iterations
+    sites = _latent_sites(model, kwargs, image, noise_sigma, key)
+    names = tuple(sorted(sites))
+    transforms = {k: biject_to(sites[k]["fn"].support) for k in names}
+    model_kw = dict(image=image, noise_sigma=noise_sigma, **kwargs)
+    cands = _candidates(sites, image, (), 0, float(kwargs.get("pixel_scale", 1.0)))
+    x_cands = _flat_inverse(transforms, names, {k: jnp.stack([c[k] for c in cands]) for k in names})
+    _, unravel_x = ravel_pytree({k: transforms[k].inv(cands[0][k]) for k in names})
+    _, unravel_t = ravel_pytree({k: cands[0][k] for k in names})
+    d = image.ravel()
+
+    def constrain(xf):
+        x = unravel_x(xf)
+        return {k: transforms[k](x[k]) for k in names}
+
+    def mean(theta, kw=model_kw):
+        """The mean image μ(θ), raveled."""
+        return gaussian_observation(model, theta, "image", **kw).loc.ravel()
+
+    coarse_kw = {**model_kw, **dict(coarse)}
+
+    obs0 = gaussian_observation(model, constrain(x_cands[0]), "image", **model_kw)
+    scale0, mask0, tr0 = obs0.scale, obs0.weight, obs0.trace
+    # a handlers.scale on the image site multiplies its log-likelihood, hence its weights w_p
+    lik_scale = 1.0 if tr0["image"].get("scale") is None else tr0["image"]["scale"]  # a number (checked by fit_map)
+    weight = (lik_scale * mask0 / scale0**2).ravel()  # fixed sigma (checked by fit_map)
+    # the log density is -f plus the likelihood's normalisation
+    log_norm = -lik_scale * jnp.sum(jnp.where(mask0 > 0, jnp.log(scale0) + 0.5 * math.log(2.0 * math.pi), 0.0))
+
+    def log_prior(theta):
+        """Every sample site but the image: the latent sites' priors and any other observed site
+        or ``numpyro.factor`` (with its ``handlers.scale``)."""
+        tr = handlers.trace(handlers.seed(handlers.substitute(model, data=theta), key)).get_trace(**model_kw)
+        parts = [jnp.sum(v["fn"].log_prob(v["value"])) * (1.0 if v.get("scale") is None else v["scale"])
+                 for k, v in tr.items() if v["type"] == "sample" and k != "image"]
+        return sum(parts) if parts else jnp.zeros(())
+
+    def terms(mean_fn, lp_fn, z, exact: bool, derivs: bool = False, curv_fn=None) -> _Terms:
+        """f, ∇f and curvature at z for mean μ(z) and log prior lp(z) (any parametrisation);
+        with ``derivs``, also (∂μ, ∂²μ) and f unguarded. With ``curv_fn`` (and ``exact``), ∂²μ
+        in the residual curvature is that of the mean ``curv_fn`` (a cheaper approximation)."""
+        def mu_aux(t):
+            m = mean_fn(t)
+            return m, m
+
+        hmu = None
+        if exact and curv_fn is not None:
+            jac, m = jax.jacfwd(mu_aux, has_aux=True)(z)
+            hmu = jax.jacfwd(jax.jacfwd(curv_fn))(z)
+        elif exact:
+            def jac_aux(t):
+                jac, m = jax.jacfwd(mu_aux, has_aux=True)(t)
+                return jac, (jac, m)
+
+            hmu, (jac, m) = jax.jacfwd(jac_aux, has_aux=True)(z)
+        else:
+            jac, m = jax.jacfwd(mu_aux, has_aux=True)(z)
+        r = d - m
+        lp, lp_g, lp_h = value_grad_hessian(pruned(lp_fn, z), z)
+        f = 0.5 * jnp.sum(weight * r * r) - lp
+        g = -jac.T @ (weight * r) - lp_g
+        h = jac.T @ (weight[:, None] * jac) - lp_h
+        if exact:
+            h = h - jnp.einsum("p,pjk->jk", weight * r, hmu)
+        out = _Terms(jnp.where(jnp.isfinite(f), f, jnp.inf), g, 0.5 * (h + h.T))
+        return out._replace(jac=jac, hess_mu=hmu, f_raw=f) if derivs else out
+
+    mean_x = lambda xf: mean(constrain(xf))  # noqa: E731
+    mean_gn = (lambda xf: mean(constrain(xf), coarse_kw)) if coarse else mean_x  # noqa: E731
+    lp_x = lambda xf: log_prior(constrain(xf))  # noqa: E731
+
+    k = x_cands.shape[1]
+    eye = jnp.eye(k)
+
+    def propose(s: _LMState) -> _LMState:
+        """Levenberg–Marquardt step from the accepted point (|eigenvalues| of the curvature)."""
+        evals, evecs = jnp.linalg.eigh(s.curv)
+        curv = jnp.maximum(jnp.abs(evals), 1e-12 * jnp.max(jnp.abs(evals)))
+        hp = (evecs * curv) @ evecs.T
+        delta = -jnp.linalg.solve(hp + s.lam * jnp.diag(jnp.diag(hp)), s.grad)
+        return s._replace(x_try=jnp.where(jnp.all(jnp.isfinite(delta)), s.x_acc + delta, s.x_acc))
+
+    def judge(s: _LMState, t: _Terms) -> _LMState:
+        """Accept the proposed point if f did not increase (``t``: the terms there); damp."""
+        accept = _no_worse(t.f, s.f_acc)
+        x_acc, f_acc, g, h = (jnp.where(accept, a, b) for a, b in ((s.x_try, s.x_acc), (t.f, s.f_acc), (t.grad, s.grad), (t.curv, s.curv)))
+        lam = jnp.clip(jnp.where(accept, s.lam * 0.1, s.lam * 10.0), 1e-12, 1e12)
+        return _LMState(x_acc, f_acc, g, h, lam, s.x_try)
+
+    def make_step(exact: bool):
+        mean_fn = mean_x if exact else mean_gn
+        curv_fn = mean_gn if (exact and coarse) else None  # the residual curvature from the cheaper model
+
+        def step(s, _):
+            return propose(judge(s, terms(mean_fn, lp_x, s.x_try, exact, curv_fn=curv_fn))), None
+        return step
+
+    n_gn = max(iterations - exact_steps, 0)
+    if coarse:
+        # starts: the moments estimate and the round galaxy; keep the better under the model itself
+        f0 = jax.vmap(lambda xf: 0.5 * jnp.sum(weight * (d - mean_x(xf)) ** 2) - lp_x(xf))(x_cands)
+        best = jnp.argmin(jnp.where(jnp.isfinite(f0), f0, jnp.inf))
+        x_start = x_cands[best]
+        state = _LMState(x_start, jnp.inf, jnp.zeros(k), eye, jnp.asarray(1e-3), x_start)
+    else:
+        # the first step's linearisation at both starts; keep the better (its f is the comparison)
+        first_exact = n_gn == 0
+        t0 = jax.vmap(lambda xf: terms(mean_x, lp_x, xf, first_exact))(x_cands)
+        best = jnp.argmin(t0.f)
+        x_start = x_cands[best]
+        start = _LMState(x_start, jnp.inf, jnp.zeros(k), eye, jnp.asarray(1e-3), x_start)
+        state = propose(judge(start, jax.tree_util.tree_map(lambda a: a[best], t0)))
+        if first_exact:
+            exact_steps = exact_steps - 1
+        else:
+            n_gn = n_gn - 1
+    if n_gn:
+        state, _ = jax.lax.scan(make_step(False), state, None, length=n_gn)
+        if coarse:  # the accepted point's f under the model itself, so the exact steps compare like with like
+            x_acc = state.x_acc
+            f_exact = 0.5 * jnp.sum(weight * (d - mean_x(x_acc)) ** 2) - lp_x(x_acc)
+            state = state._replace(f_acc=jnp.where(jnp.isfinite(f_exact), f_exact, jnp.inf))
+    if exact_steps:
+        state, _ = jax.lax.scan(make_step(True), state, None, length=exact_steps)
+    # The last proposed step is not yet judged: diagnose both end points in the model's
+    # parameters and keep the better (exact Hessian for the status and the result), or, with
+    # judge_last=False, the proposal alone (not CONVERGED unless it decreased f).
+    mean_t = lambda tf: mean(unravel_t(tf))  # noqa: E731
+    lp_t = lambda tf: log_prior(unravel_t(tf))  # noqa: E731
+    t_try = ravel_pytree(constrain(state.x_try))[0]
+
+    def improves(f_new):
+        return jnp.isfinite(f_new) & _no_worse(f_new, state.f_acc)
+
+    if opts.judge_last:
+        t_acc = ravel_pytree(constrain(state.x_acc))[0]
+        f_t = 0.5 * jnp.sum(weight * (d - mean_t(t_try)) ** 2) - lp_t(t_try)
+        theta_flat = jnp.where(improves(f_t), t_try, t_acc)
+    else:
+        theta_flat = t_try
+    at = terms(mean_t, lp_t, theta_flat, True, derivs=True)
+    theta = unravel_t(theta_flat)
+    diag = _status(theta, names, -at.f, -at.grad, at.curv, opts.tol, opts.boundary)
+    status = diag.status
+    if not opts.judge_last:
+        status = jnp.where((status == FitStatus.CONVERGED) & ~improves(at.f), jnp.int32(FitStatus.MAX_ITERATIONS), status)
+    fit = GalaxyFit(theta, theta_flat, log_norm - at.f_raw, diag.grad_norm, diag.decrement, at.curv, jnp.int32(iterations),
+                    best.astype(jnp.int32), status)
+    extra = None if opts.at_mode is None else opts.at_mode(theta_flat, at.jac, at.hess_mu, weight, lp_t)
+    return FastFit(fit, extra)
+
+
+def _fast_path_refusal(model, kwargs, image, noise_sigma, key) -> str | None:
+    """Why ``method="fast"`` cannot fit this model (``None`` if it can).
+
+    One small compiled probe (traced once, run once) rather than the same work op by op: the
+    model run eagerly under ``jacfwd`` dispatches (and compiles) a few hundred single
+    primitives, several seconds at the first call."""
+    info: dict = {}
+
+    def probe(image, noise_sigma):
+        sites = _latent_sites(model, kwargs, image, noise_sigma, key)
+        flat0, unravel = ravel_pytree({k: v["value"] for k, v in sites.items()})
+        tr = gaussian_observation(model, unravel(flat0), "image", image=image, noise_sigma=noise_sigma, **kwargs).trace
+        lik_scale = tr["image"].get("scale")
+        info["scale_shape"] = None if lik_scale is None else tuple(jnp.shape(lik_scale))
+
+        def scale(tf):
+            return gaussian_observation(model, unravel(tf), "image", image=image, noise_sigma=noise_sigma, **kwargs).scale
+
+        return jnp.any(jax.jacfwd(scale)(flat0) != 0)
+
+    sigma_moves = bool(jit(probe)(image, noise_sigma))
+    if info["scale_shape"] not in (None, ()):
+        return (f"method='fast' needs a scalar handlers.scale on the observation site 'image', got shape {info['scale_shape']}; "
+                "weight pixels with a noise_sigma map or a mask, or use method='robust'")
+    if sigma_moves:
+        return "method='fast' needs the observation site's sigma to be fixed (it depends on a latent site); use method='robust'"
+    return None

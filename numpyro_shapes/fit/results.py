@@ -1,0 +1,152 @@
+"""What a fit returns: per-galaxy status codes, the static description of what was fitted, and
+the batched result (:class:`MapFit`), plus :class:`GalaxyFit`, the per-galaxy fields both fitting
+paths produce."""
+
+from __future__ import annotations
+
+import enum
+from dataclasses import dataclass, field
+from typing import Callable, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from ..errors import ShapesValueError
+
+#: Latent site names treated as ellipticity (get extra starts and the boundary check).
+ELLIPTICITY_SITES = ("e", "e1", "e2")
+
+
+class FitStatus(enum.IntEnum):
+    """Per-galaxy outcome of :func:`fit_map` (stored as ``int`` codes in :attr:`MapFit.status`)."""
+
+    #: Newton decrement below tolerance at a strict local maximum.
+    CONVERGED = 0
+    #: Iteration limit reached before the decrement fell below tolerance.
+    MAX_ITERATIONS = 1
+    #: NaN/inf in the parameters, log density, gradient or Hessian (e.g. a NaN pixel).
+    NON_FINITE = 2
+    #: The ellipticity ran to the edge of its support, |e| -> 1 (no interior mode).
+    ON_BOUNDARY = 3
+    #: Stationary point whose Hessian is not negative definite (saddle or flat direction).
+    NOT_A_MAXIMUM = 4
+
+
+@jax.tree_util.register_static
+@dataclass(frozen=True, eq=False)
+class FitSpec:
+    """What was fitted: the model, its fixed keyword arguments and the parameter layout.
+
+    Static (no array leaves): it travels through ``jit``/``vmap`` untouched, and lets the
+    bias engine re-evaluate the same model at the mode.
+    """
+
+    model: Callable
+    model_kwargs: dict = field(default_factory=dict)
+    names: tuple[str, ...] = ()
+    shapes: tuple[tuple[int, ...], ...] = ()
+
+    @property
+    def flat_names(self) -> tuple[str, ...]:
+        """Names of the flattened parameter vector, e.g. ``("e[0]", "e[1]", "size")``."""
+        out = []
+        for n, s in zip(self.names, self.shapes):
+            k = int(np.prod(s)) if s else 1
+            out += [n] if not s else [f"{n}[{i}]" for i in range(k)]
+        return tuple(out)
+
+
+class MapFit(NamedTuple):
+    """Per-galaxy MAP/MLE results (leading axis: galaxies). A pytree: jit, vmap, save.
+
+    Attributes:
+        params: the mode in the model's own parameters, ``{site: (n, *site_shape)}``.
+        flat: ``(n, k)`` the same, flattened in :attr:`FitSpec.flat_names` order.
+        log_density: ``(n,)`` log joint density at the mode (log likelihood + log prior).
+        grad_norm: ``(n,)`` Euclidean norm of ``∇_θ log p`` at the mode.
+        decrement: ``(n,)`` Newton decrement ``λ² = g^T H^{-1} g`` at the mode.
+        hessian: ``(n, k, k)`` ``-∇²_θ log p`` at the mode (the observed information; its
+            inverse is the Laplace covariance).
+        n_iter: ``(n,)`` Newton polishing iterations used after BFGS.
+        best_start: ``(n,)`` index of the start that won.
+        status: ``(n,)`` :class:`FitStatus` codes.
+        noise_sigma: the pixel noise each galaxy was fitted with (broadcast to ``(n, ...)``).
+        spec: the static :class:`FitSpec`.
+    """
+
+    params: dict
+    flat: jax.Array
+    log_density: jax.Array
+    grad_norm: jax.Array
+    decrement: jax.Array
+    hessian: jax.Array
+    n_iter: jax.Array
+    best_start: jax.Array
+    status: jax.Array
+    noise_sigma: jax.Array
+    spec: FitSpec
+
+    @property
+    def converged(self) -> jax.Array:
+        """``(n,)`` boolean: status is CONVERGED."""
+        return self.status == FitStatus.CONVERGED
+
+    def ellipticity(self) -> jax.Array:
+        """``(n, 2)`` fitted ellipticity of a galaxy model (fixed component filled in for 1-D fits)."""
+        p = self.params
+        if "e" in p:
+            return p["e"]
+        fixed = jnp.asarray(self.spec.model_kwargs.get("e_fixed", (0.0, 0.0)), dtype=float)
+        if "e1" in p:
+            return jnp.stack([p["e1"], jnp.broadcast_to(fixed[1], p["e1"].shape)], -1)
+        if "e2" in p:
+            return jnp.stack([jnp.broadcast_to(fixed[0], p["e2"].shape), p["e2"]], -1)
+        raise ShapesValueError(f"this fit has no ellipticity site (sites: {self.spec.names})")
+
+    def status_names(self) -> list[str]:
+        """Readable status per galaxy (``"CONVERGED"``, ``"ON_BOUNDARY"``, ...)."""
+        return [FitStatus(int(s)).name for s in np.asarray(self.status)]
+
+    def status_counts(self) -> dict[str, int]:
+        """How many galaxies ended in each status."""
+        s = np.asarray(self.status)
+        return {st.name: int(np.sum(s == st.value)) for st in FitStatus}
+
+    def to_dataset(self):
+        """An ``xarray.Dataset`` with dimensions ``galaxy`` and ``param`` (ArviZ-friendly)."""
+        import xarray as xr
+
+        names = list(self.spec.flat_names)
+        n = int(self.flat.shape[0])
+        data = {
+            "estimate": (("galaxy", "param"), np.asarray(self.flat)),
+            "log_density": (("galaxy",), np.asarray(self.log_density)),
+            "grad_norm": (("galaxy",), np.asarray(self.grad_norm)),
+            "decrement": (("galaxy",), np.asarray(self.decrement)),
+            "hessian": (("galaxy", "param", "param_b"), np.asarray(self.hessian)),
+            "n_iter": (("galaxy",), np.asarray(self.n_iter)),
+            "best_start": (("galaxy",), np.asarray(self.best_start)),
+            "status": (("galaxy",), np.asarray(self.status)),
+        }
+        coords = {"galaxy": np.arange(n), "param": names, "param_b": names}
+        ds = xr.Dataset(data, coords=coords)
+        ds["status"].attrs["flag_values"] = [s.value for s in FitStatus]
+        ds["status"].attrs["flag_meanings"] = " ".join(s.name for s in FitStatus)
+        return ds
+
+
+
+class GalaxyFit(NamedTuple):
+    """One fitting path's result per galaxy: :class:`MapFit`'s fields but ``noise_sigma`` and
+    ``spec`` (the same names and meanings; a leading galaxy axis once batched)."""
+
+    params: dict
+    flat: jax.Array
+    log_density: jax.Array
+    grad_norm: jax.Array
+    decrement: jax.Array
+    hessian: jax.Array
+    n_iter: jax.Array
+    best_start: jax.Array
+    status: jax.Array

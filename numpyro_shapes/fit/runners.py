@@ -1,0 +1,139 @@
+"""The compiled fits and their caches: one jitted, vmapped program per model, static model
+arguments and settings, reused by every chunk and every later call with the same ones.
+
+**Cache keys hold what they name.** A key names the model (and any argument compared by identity:
+a callable, a tracer, an object without a value fingerprint) by :class:`_Ref`, which compares by
+identity and holds a strong reference. An ``id`` alone could be reused by a new object once the
+old one is garbage-collected, and the new model would be handed the old one's compiled program;
+with the object held by its key, no other object can have its ``id`` while the entry exists.
+Models are usually module-level functions and the caches are bounded (:data:`_MAX_RUNNERS`), so
+the references cost nothing that matters; a ``weakref`` with a callback removing the entry would
+also serve, but not every object can be weakly referenced and the callback would mutate the
+caches from inside the garbage collector.
+"""
+
+from __future__ import annotations
+
+from functools import partial
+from typing import Any, Callable
+
+import jax
+import numpy as np
+import numpyro
+
+from .._xla import jit
+from ..errors import ShapesValueError
+from .chunks import _WARM, Runner
+from .fast import FastSettings, _fast_path_refusal, _fit_one_fast
+from .robust import RobustSettings, _robust_batch
+
+
+class _Ref:
+    """An object in a cache key, by identity (``is``, not ``==``), held by a strong reference."""
+
+    __slots__ = ("obj",)
+
+    def __init__(self, obj: Any):
+        self.obj = obj
+
+    def __hash__(self) -> int:
+        return id(self.obj)
+
+    def __eq__(self, other: object) -> bool:
+        return isinstance(other, _Ref) and other.obj is self.obj
+
+    def __repr__(self) -> str:
+        return f"_Ref({self.obj!r})"
+
+
+def _freeze(obj: Any) -> Any:
+    """A hashable fingerprint of model arguments (values, not identities, where possible; an
+    identity is held by :class:`_Ref`, so it cannot be reused while the fingerprint exists)."""
+    if obj is None or isinstance(obj, (str, bool, int, float, complex)):
+        return (type(obj).__name__, obj)
+    if isinstance(obj, tuple) and hasattr(obj, "_asdict"):  # a NamedTuple, e.g. a path's settings
+        return ("namedtuple", type(obj).__qualname__, _freeze(obj._asdict()))
+    if isinstance(obj, (tuple, list)):
+        return ("seq", tuple(_freeze(o) for o in obj))
+    if isinstance(obj, dict):
+        return ("dict", tuple(sorted((str(k), _freeze(v)) for k, v in obj.items())))
+    if isinstance(obj, (np.ndarray, jax.Array, np.generic)):
+        if isinstance(obj, jax.core.Tracer):
+            return ("id", _Ref(obj))
+        a = np.asarray(obj)
+        return ("array", a.shape, str(a.dtype), a.tobytes())
+    if isinstance(obj, numpyro.distributions.Distribution):
+        leaves, treedef = jax.tree_util.tree_flatten(obj)
+        return ("dist", type(obj).__qualname__, str(treedef), tuple(_freeze(v) for v in leaves))
+    if callable(obj):
+        return ("callable", _Ref(obj))
+    return ("id", _Ref(obj))
+
+
+def _split_distributions(kwargs: dict) -> tuple[dict, dict]:
+    """Model arguments that are Distributions with array parameters (passed to the compiled fit
+    as traced pytrees, so priors that differ only in their parameters, e.g. ``σ_e = 0.3`` and
+    ``0.2``, share one compilation) vs the rest (static: part of the compilation key, since a
+    model may need their concrete values, as ``galaxy_model`` does with a fixed ``size``)."""
+    traced, static = {}, {}
+    for k, v in kwargs.items():
+        leaves = jax.tree_util.tree_leaves(v) if isinstance(v, numpyro.distributions.Distribution) else None
+        if leaves is not None and all(isinstance(a, (jax.Array, np.ndarray)) and not isinstance(a, jax.core.Tracer) for a in leaves):
+            traced[k] = v
+        else:
+            static[k] = v
+    return traced, static
+
+
+#: Compiled fits by (model, static arguments, traced argument names, settings, per-galaxy
+#: noise, method); the oldest goes when :data:`_MAX_RUNNERS` are held.
+_RUNNERS: dict = {}
+_MAX_RUNNERS = 32
+
+
+def _runner(model: Callable, kwargs: dict, settings: RobustSettings | FastSettings, per_gal: bool) -> Runner:
+    """A jitted, vmapped fit of a chunk, ``run(images, sig)``, compiled once per model, static
+    arguments and settings (cached on their values); Distribution arguments are traced. The
+    settings' type picks the path: :class:`RobustSettings` or :class:`FastSettings`."""
+    traced, static = _split_distributions(kwargs)
+    method = "robust" if isinstance(settings, RobustSettings) else "fast"
+    key = (_Ref(model), _freeze(static), tuple(sorted(traced)), _freeze(settings), per_gal, method)
+    if key not in _RUNNERS:
+        if method == "robust":
+
+            def run(images, sig, dists):
+                return _robust_batch(images, sig, per_gal=per_gal, model=model, kwargs={**static, **dists}, opts=settings)
+
+        else:
+
+            def run(images, sig, dists):
+                one = partial(_fit_one_fast, model=model, kwargs={**static, **dists}, opts=settings)
+                return jax.vmap(one, in_axes=(0, 0 if per_gal else None))(images, sig)
+
+        if len(_RUNNERS) >= _MAX_RUNNERS:
+            old = next(iter(_RUNNERS))
+            _RUNNERS.pop(old)
+            _WARM.difference_update({w for w in _WARM if w[0] == old})  # a new jit object traces again
+        _RUNNERS[key] = jit(run)
+    return Runner(key, _RUNNERS[key], traced)
+
+
+#: :func:`_check_fixed_scale`'s verdicts by (model, arguments, stamp shape, noise shape).
+_FIXED_SCALE: dict = {}
+
+
+def _check_fixed_scale(model, kwargs, image, noise_sigma, key) -> None:
+    """``method="fast"`` needs a Gaussian observation whose sigma does not depend on the latents,
+    and a scalar ``handlers.scale`` (if any) on the image site, which it folds into its pixel
+    weights.
+
+    The check traces and differentiates the model once, in one small compiled probe
+    (:func:`~numpyro_shapes.fit.fast._fast_path_refusal`); its answer is cached per model,
+    arguments and stamp shape, so repeated calls (chunks, S/N points) pay it once."""
+    ck = (_Ref(model), _freeze(kwargs), tuple(np.shape(image)), tuple(np.shape(noise_sigma)))
+    if ck not in _FIXED_SCALE:
+        if len(_FIXED_SCALE) >= _MAX_RUNNERS:
+            _FIXED_SCALE.pop(next(iter(_FIXED_SCALE)))
+        _FIXED_SCALE[ck] = _fast_path_refusal(model, kwargs, image, noise_sigma, key)
+    if _FIXED_SCALE[ck] is not None:
+        raise ShapesValueError(_FIXED_SCALE[ck])
