@@ -23,6 +23,7 @@ from .bias import (
 )
 from .distributions import EllipticityPrior, EllipticityPrior1D, UniformDisk, unit_disk
 from .errors import ShapesError, ShapesPrecisionError, ShapesShapeError, ShapesValueError
+from ._xla import default_cache_dir, enable_compilation_cache
 from .fit import FitStatus, MapFit, fit_map
 from .models import galaxy_model
 
@@ -63,4 +64,6 @@ __all__ = [
     "ShapesValueError",
     "ShapesShapeError",
     "ShapesPrecisionError",
+    "enable_compilation_cache",
+    "default_cache_dir",
 ]

@@ -38,6 +38,7 @@ import contextlib
 import functools
 import os
 import threading
+from pathlib import Path
 from typing import Any, Callable
 
 import jax
@@ -77,6 +78,48 @@ def compiler_options() -> tuple[tuple[str, Any], ...]:
     except Exception:  # noqa: BLE001 - an older/newer jaxlib without these options
         return ()
     return tuple(sorted(opts.items()))
+
+
+#: Environment variable naming the folder of JAX's persistent compilation cache that
+#: :func:`enable_compilation_cache` (and so the ``numpyro-shapes`` command line) uses by default;
+#: ``0``, ``off`` or an empty value: no cache.
+CACHE_ENV = "NUMPYRO_SHAPES_COMPILE_CACHE"
+
+
+def default_cache_dir() -> Path | None:
+    """The compilation-cache folder used when none is given: ``$NUMPYRO_SHAPES_COMPILE_CACHE``
+    if set (``None`` when it says ``0``/``off``/empty), else ``numpyro_shapes/jax`` under the
+    user's cache folder (``$XDG_CACHE_HOME``, default ``~/.cache``)."""
+    raw = os.environ.get(CACHE_ENV)
+    if raw is not None:
+        raw = raw.strip()
+        return None if raw.lower() in ("", "0", "off", "false", "none") else Path(raw).expanduser()
+    base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
+    return Path(base) / "numpyro_shapes" / "jax"
+
+
+def enable_compilation_cache(path: str | os.PathLike | None = None) -> Path | None:
+    """Turn on JAX's persistent compilation cache in ``path`` (default :func:`default_cache_dir`).
+
+    A later process that compiles the same program (same model configuration, chunk length,
+    jax version and options) loads it from the folder instead of compiling it: the first
+    :func:`~numpyro_shapes.fit.fit_map` of a process then costs the load, not the compilation.
+    This sets process-wide JAX options (``jax_compilation_cache_dir`` and the thresholds, set
+    to cache every program), so it is for applications to call; importing the package never
+    does (the ``numpyro-shapes`` command line calls it unless ``--no-compile-cache``).
+
+    Returns:
+        The folder in use (created if missing), or ``None`` when ``path`` is ``None`` and
+        ``$NUMPYRO_SHAPES_COMPILE_CACHE`` turns the cache off (nothing is changed then).
+    """
+    folder = Path(path).expanduser() if path is not None else default_cache_dir()
+    if folder is None:
+        return None
+    folder.mkdir(parents=True, exist_ok=True)
+    jax.config.update("jax_compilation_cache_dir", str(folder.resolve()))
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
+    jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
+    return folder.resolve()
 
 
 @functools.cache

@@ -6,6 +6,12 @@
     numpyro-shapes fit stamps.fits shapes.parquet          # MAP + MLE, first-order corrected, one row per object
     numpyro-shapes fit stamps.npz shapes.fits --dask 4     # chunks on a local Dask cluster of 4 workers
     numpyro-shapes fit stamps.fits out.parquet --scheduler tcp://host:8786 --chunk-size 4096
+
+Every subcommand keeps JAX's persistent compilation cache in a user cache folder
+(:func:`numpyro_shapes.default_cache_dir`: ``$NUMPYRO_SHAPES_COMPILE_CACHE``, else
+``~/.cache/numpyro_shapes/jax``), so a second run loads its compiled programs instead of
+compiling them again; ``--compile-cache DIR`` names another folder and ``--no-compile-cache``
+turns it off. A cache folder the calling application has already configured is kept.
 """
 
 from __future__ import annotations
@@ -14,7 +20,7 @@ import argparse
 import sys
 from typing import Sequence
 
-__all__ = ["main", "build_parser"]
+__all__ = ["main", "build_parser", "compile_cache"]
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -22,8 +28,14 @@ def build_parser() -> argparse.ArgumentParser:
     from .reproduce import STAGES
 
     ap = argparse.ArgumentParser(prog="numpyro-shapes", description="Galaxy shapes and shear with NumPyro (Hall & Taylor).")
+    common = argparse.ArgumentParser(add_help=False)
+    cache = common.add_mutually_exclusive_group()
+    cache.add_argument("--compile-cache", default=None, metavar="DIR",
+                       help="JAX persistent compilation cache folder, shared by runs and Dask workers "
+                            "(default: $NUMPYRO_SHAPES_COMPILE_CACHE, else ~/.cache/numpyro_shapes/jax)")
+    cache.add_argument("--no-compile-cache", action="store_true", help="compile everything afresh, keep nothing")
     sub = ap.add_subparsers(dest="command", required=True)
-    rp = sub.add_parser("reproduce", help="reproduce the paper's experiments: figures and a claims table",
+    rp = sub.add_parser("reproduce", parents=[common], help="reproduce the paper's experiments: figures and a claims table",
                         description="Run the paper's experiments and write figures (PNG) and the claims table "
                                     "(Markdown and CSV) to --out. Finished stages are cached there and reused.")
     size = rp.add_mutually_exclusive_group()
@@ -40,7 +52,7 @@ def build_parser() -> argparse.ArgumentParser:
     rp.add_argument("--force", action="store_true", help="recompute stages even if cached")
     rp.add_argument("--no-progress", action="store_true", help="no progress bars")
 
-    fp = sub.add_parser("fit", help="fit a file of postage stamps: one table row per object (MAP/MLE, bias-corrected)",
+    fp = sub.add_parser("fit", parents=[common], help="fit a file of postage stamps: one table row per object (MAP/MLE, bias-corrected)",
                         description="Fit every stamp of INPUT (FITS cube with a NOISE or WEIGHT extension, .npz or zarr) "
                                     "with the MAP and/or MLE, apply the first-order noise-bias correction and write one "
                                     "row per object to OUTPUT (.parquet or .fits). Chunks are written as they finish to "
@@ -61,7 +73,6 @@ def build_parser() -> argparse.ArgumentParser:
     where = fp.add_mutually_exclusive_group()
     where.add_argument("--scheduler", default=None, metavar="ADDRESS", help="run chunks on this dask.distributed scheduler")
     where.add_argument("--dask", type=int, default=None, metavar="N", help="run chunks on a local Dask cluster of N worker processes")
-    fp.add_argument("--compile-cache", default=None, metavar="DIR", help="JAX persistent compilation cache folder (shared by workers)")
     fp.add_argument("--parts-dir", default=None, help="folder for the per-chunk part files (default OUTPUT.parts)")
     fp.add_argument("--keep-parts", action="store_true", help="keep the part files after assembling OUTPUT")
     fp.add_argument("--no-resume", action="store_true", help="refuse to continue from existing part files")
@@ -70,12 +81,33 @@ def build_parser() -> argparse.ArgumentParser:
     return ap
 
 
+def compile_cache(args: argparse.Namespace) -> str | None:
+    """The compilation-cache folder of a parsed command line, turned on in this process.
+
+    ``--no-compile-cache``: none. ``--compile-cache DIR``: ``DIR``. Otherwise a folder that the
+    calling process has already configured (``jax_compilation_cache_dir``) is kept, else
+    :func:`numpyro_shapes.default_cache_dir` (``None`` when ``$NUMPYRO_SHAPES_COMPILE_CACHE``
+    is ``0``/``off``).
+    """
+    import jax
+
+    from ._xla import enable_compilation_cache
+
+    if args.no_compile_cache:
+        return None
+    if args.compile_cache is None and jax.config.jax_compilation_cache_dir:
+        return str(jax.config.jax_compilation_cache_dir)
+    folder = enable_compilation_cache(args.compile_cache)
+    return None if folder is None else str(folder)
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of the ``numpyro-shapes`` console script."""
     args = build_parser().parse_args(argv)
     import jax
 
     jax.config.update("jax_enable_x64", True)  # the application, not the library, sets x64
+    cache = compile_cache(args)
     if args.command == "reproduce":
         from .reproduce import run
 
@@ -98,7 +130,7 @@ def main(argv: Sequence[str] | None = None) -> int:
                 sigma_e=args.sigma_e, size=args.size, peak=args.peak, flux=args.flux, method=args.method,
                 chunk_size=args.chunk_size, seed=args.seed, scheduler=args.scheduler, dask_workers=args.dask,
                 resume=not args.no_resume, overwrite=args.overwrite, keep_parts=args.keep_parts,
-                parts_dir=args.parts_dir, compile_cache=args.compile_cache, progress=False if args.no_progress else None,
+                parts_dir=args.parts_dir, compile_cache=cache, progress=False if args.no_progress else None,
             )
         except ShapesError as err:
             print(f"numpyro-shapes fit: error: {err}", file=sys.stderr)
