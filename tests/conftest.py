@@ -29,6 +29,8 @@ def pytest_configure(config):
     if not hasattr(config, "workerinput"):
         _cpu_options_everywhere()
     if not _cache_wanted(config):
+        # the command line's default user cache stays out of a test run (and its subprocesses)
+        os.environ["NUMPYRO_SHAPES_COMPILE_CACHE"] = "0"
         return
     if not hasattr(config, "workerinput") and _CACHE_ENV not in os.environ:
         # the controller (or a single process): a fresh folder, inherited by the workers it spawns
@@ -37,6 +39,9 @@ def pytest_configure(config):
         config._numpyro_shapes_cache = path
     path = os.environ.get(_CACHE_ENV)
     if path:
+        # the command line run in a subprocess (``numpyro-shapes fit``) shares the run's cache,
+        # not the user's cache folder
+        os.environ["NUMPYRO_SHAPES_COMPILE_CACHE"] = path
         jax.config.update("jax_compilation_cache_dir", path)
         jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
 
@@ -68,13 +73,17 @@ def _cpu_options_everywhere() -> None:
     entries), far inside every tolerance here; benchmarks, examples run by hand and users keep
     XLA's default.
     """
+    # The optimisation level goes into XLA_FLAGS before anything starts the backend here (the
+    # probe below does): XLA reads the flags once, so a single-process run (``-n 0``) compiles
+    # at the level of the subprocesses it starts, whose results some tests compare bit for bit.
+    flags = os.environ.get("XLA_FLAGS", "")
+    if TEST_OPT_LEVEL and "--xla_backend_optimization_level=" not in flags:
+        flags = f"{flags} --xla_backend_optimization_level={int(TEST_OPT_LEVEL)}".strip()
+        os.environ["XLA_FLAGS"] = flags
     from numpyro_shapes import _xla
 
     opts = _xla.compiler_options()
-    flags = os.environ.get("XLA_FLAGS", "")
     extra = [f"--{k}={str(v).lower()}" for k, v in opts if f"--{k}=" not in flags]
-    if TEST_OPT_LEVEL and "--xla_backend_optimization_level=" not in flags:
-        extra.append(f"--xla_backend_optimization_level={int(TEST_OPT_LEVEL)}")
     if extra:
         os.environ["XLA_FLAGS"] = " ".join([flags] + extra).strip()
 
@@ -131,3 +140,18 @@ def tiny_reproduction(tmp_path_factory):
     out = tmp_path_factory.mktemp("reproduce") / "tiny"
     assert cli.main(["reproduce", "--tiny", "--out", str(out), "--no-progress"]) == 0
     return out
+
+
+@pytest.fixture
+def optimised_xla(monkeypatch):
+    """The package's programs compiled at XLA's default LLVM optimisation level (3) in this test,
+    not the run's ``TEST_OPT_LEVEL``: for the tests whose time goes into running compiled
+    sampling loops (NUTS), which level 0 runs about 3x slower, rather than into compiling them.
+    A per-compilation option, fixed at the first call of each ``numpyro_shapes._xla.jit``
+    program: a runner first compiled here keeps level 3 in the later tests that reuse it (the
+    levels agree to rounding, as ``_cpu_options_everywhere`` says), and the persistent cache
+    keys on the options."""
+    from numpyro_shapes import _xla
+
+    opts = tuple(sorted({**dict(_xla.compiler_options()), "xla_backend_optimization_level": 3}.items()))
+    monkeypatch.setattr(_xla, "compiler_options", lambda: opts)

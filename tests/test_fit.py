@@ -157,7 +157,7 @@ def test_one_component_fit_matches_grid(key):
 @pytest.mark.parametrize("nu, n, prior", [
     pytest.param(10.0, 200, None, id="nu10-mle", marks=pytest.mark.slow),  # the long statistical runs: -m slow
     pytest.param(10.0, 200, EllipticityPrior(0.3), id="nu10-map", marks=pytest.mark.slow),
-    pytest.param(20.0, 100, None, id="nu20-mle"),
+    pytest.param(20.0, 100, None, id="nu20-mle", marks=pytest.mark.slow),  # nu20-map keeps the robust/fast match in the default run
     pytest.param(20.0, 100, EllipticityPrior(0.3), id="nu20-map"),
 ])
 def test_no_failures_at_nu10_and_nu20(nu, n, prior):

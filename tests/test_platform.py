@@ -50,14 +50,31 @@ REPRO = textwrap.dedent(
 )
 
 
-@pytest.mark.parametrize("serial", ["default", "1"])
+def _serialised_by_default() -> bool:
+    """Whether this jaxlib's CPU default is already the serialised mode (``_xla.DEADLOCKING_JAXLIB``),
+    read from the version alone, as ``_xla.lapack_serialised`` does, without starting a backend."""
+    import jaxlib
+
+    from numpyro_shapes import _xla
+
+    version = tuple(int(p) for p in jaxlib.__version__.split(".")[:2] if p.isdigit())
+    first, last = _xla.DEADLOCKING_JAXLIB
+    return os.environ.get("NUMPYRO_SHAPES_SERIAL_LAPACK") is None and first <= version < last
+
+
+#: "1" (forced on) is a second configuration only where the default is not already it.
+SERIAL_MODES = ["default"] if _serialised_by_default() else ["default", "1"]
+
+
+@pytest.mark.parametrize("serial", SERIAL_MODES)
 def test_package_programs_with_batched_lapack_calls_finish(serial):
     """The package's own programs finish on every supported jaxlib: two independent batched
     LAPACK calls compiled by ``_xla.jit``, then a 6-parameter fast fit and laplace-is from two
     threads. On jaxlib 0.10.x plain ``jax.jit`` of the first hangs for ever at 0% CPU, and so
     did the laplace-is chunks; ``_xla.jit`` chains the calls within a program and runs such
     programs one at a time there (``serial="default"``), and ``"1"`` forces both on this jaxlib
-    too. In a subprocess with a timeout, so a regression fails instead of hanging the suite."""
+    too (run only where it differs from the default). In a subprocess with a timeout, so a
+    regression fails instead of hanging the suite."""
     env = {"PATH": "", "JAX_PLATFORMS": "cpu", "XLA_FLAGS": os.environ.get("XLA_FLAGS", "")}
     if serial != "default":
         env["NUMPYRO_SHAPES_SERIAL_LAPACK"] = serial
@@ -68,7 +85,7 @@ def test_package_programs_with_batched_lapack_calls_finish(serial):
 
         raise AssertionError(f"batched eigh + solve hung under jaxlib {jaxlib.__version__} (XLA:CPU pool deadlock)")
     assert out.returncode == 0 and out.stdout.startswith("ok"), out.stderr[-3000:]
-    if serial == "1":
+    if serial == "1" or _serialised_by_default():
         assert out.stdout.split()[1] == "True"
 
 

@@ -63,7 +63,7 @@ def _mc_se(idata):
 
 
 @pytest.mark.parametrize("method", ["nuts", "laplace-is"])
-def test_linear_gaussian_posterior_matches_closed_form(linear_data, method):
+def test_linear_gaussian_posterior_matches_closed_form(linear_data, method, optimised_xla):
     y, sigma = linear_data
     idata = posterior.sample(linear_model, y, noise_sigma=sigma, method=method, num_warmup=300, num_samples=500, num_draws=2000, key=jax.random.PRNGKey(1))
     mu, sd, se, ess = _mc_se(idata)
@@ -83,7 +83,7 @@ def test_linear_gaussian_posterior_matches_closed_form(linear_data, method):
 
 
 @pytest.mark.parametrize("method", ["nuts", "laplace-is"])
-def test_positive_site_posterior_is_the_prior_in_the_models_parameters(method):
+def test_positive_site_posterior_is_the_prior_in_the_models_parameters(method, optimised_xla):
     """LogNormal(0, 0.5): mode exp(-0.25) (the MAP, in the model's parameter), mean exp(0.125).
     A sampler that forgot the log-Jacobian of the exp transform would give another mean."""
     y = np.zeros((1, 2, 2))
@@ -195,7 +195,7 @@ def test_laplace_covariance_check_fails_for_a_skewed_posterior():
     assert not table.loc["laplace_cov", "passed"]
 
 
-def test_flags_unmixed_chains_and_unreliable_weights():
+def test_flags_unmixed_chains_and_unreliable_weights(optimised_xla):
     y = np.zeros((2, 2, 2))
     short = posterior.sample(lognormal_model, y, noise_sigma=1.0, method="nuts", num_warmup=10, num_samples=30, num_chains=2)
     assert not short["diagnostics"]["mixed"].values.any()  # 60 draws cannot reach ESS 200
@@ -222,7 +222,7 @@ def test_sbc_two_parameter_galaxy_nuts():
 
 @pytest.mark.xdist_group("sbc_laplace")  # one worker: the two share the model and its compilation
 @pytest.mark.parametrize("factor", [pytest.param(1.0, id="calibrated", marks=pytest.mark.slow),  # in -m slow
-                                    pytest.param(0.5, id="overconfident")])
+                                    pytest.param(0.5, id="overconfident", marks=pytest.mark.slow)])
 def test_sbc_laplace_is_passes_and_detects_an_overconfident_posterior(factor):
     """Simulate with σ, infer with factor·σ: uniform ranks at factor 1 (the χ² test accepts);
     at factor 1/2 ranks pile up at the ends and it rejects."""
