@@ -3,10 +3,7 @@
 XLA:CPU (recent jaxlib versions) emits fused elementwise kernels with its newer "fusion emitters"
 by default. For this package's programs (renders of small stamps built from ``erf``/``exp``,
 their forward-mode derivatives, batched while loops) the older emitters compile faster and run
-faster on CPU. On the project's 2-core machine (jax 0.9.2; both compilations of the same
-function in one process, timed alternately) the ``method="fast"`` fit of 1000 paper stamps runs
-1.3-1.5x faster and compiles about 1.3x faster, the first-order bias terms run 1.3x faster, and
-the results agree to 2e-16 (``docs/api/fit.md`` has the table and the end-to-end numbers).
+faster on CPU, with results equal to rounding (measured in ``docs/api/fit.md``).
 
 :func:`jit` is ``jax.jit`` with ``compiler_options=CPU_COMPILER_OPTIONS`` when the default backend
 is the CPU and this jaxlib accepts them (probed once by compiling a trivial function; an

@@ -108,9 +108,9 @@ PREDICTION_STEP = 1e-4
 #: estimator, 15-35 s on 2 shared cores, for a few stamps at ν ≲ 15; ``tiny``/``quick`` flag them instead).
 ROBUST_FALLBACK_MODES = ("full",)
 #: Extra options of the fast fits (``fit_map(method="fast", ...)``). Empty: ``fit_map``'s
-#: defaults, which since 2026-12-21 include coarse Gauss–Newton steps for ``galaxy_model``
-#: (``coarse_kwargs="auto"``: ``{"quad_order": 4}``); on 8192 ring stamps at ν = 30, 40 and 80
-#: they left 0 unconverged, as the plain steps did (docs/api/fit.md).
+#: defaults, including its coarse Gauss–Newton steps for ``galaxy_model``
+#: (``coarse_kwargs="auto"``: ``{"quad_order": 4}``), which converge on the ring stamps as the
+#: plain steps do (``docs/performance.md``).
 FAST_OPTIONS: dict = {}
 #: Stamps per robust-fallback chunk (padded).
 ROBUST_CHUNK = 32

@@ -59,12 +59,8 @@ below the exact engine's own rounding: ``tests/test_reproduce_tab1d.py`` finds a
 :func:`~numpyro_shapes.bias.second_order_bias` to $\lesssim 3\times10^{-10}$ relative, up to
 $e_\mathrm{max}$, at several $\sigma/S$.
 
-**Throughput** (this 2-core machine, shared with other jobs, float64, 10×10 stamps): one
-compiled chunk of 4096 stamps fits at ≈ 5e4 stamps/s on one thread (the global-search matrix
-product alone ≈ 3.5e5/s); :func:`fit_1d` on 32768 stamps ≈ 2.5–4e4 fits/s, MLE or MAP, S/N 5–40
-(``fit_map(method="fast")``: ≈ 2.7e3/s); :func:`bias_1d` ≈ 3e6 galaxies/s
-(``bias.correct(order=2)``: ≈ 1.3e3/s). Building a table (compile-dominated) takes ≈ 4 s for
-$e_1$ and ≈ 7 s for $e_2$ (renderer order 46).
+**Throughput**: tens of thousands of fits per second on one thread, ten times the fast fitter
+(measured in ``docs/performance.md``).
 """
 
 from __future__ import annotations
