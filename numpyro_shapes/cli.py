@@ -109,11 +109,16 @@ def main(argv: Sequence[str] | None = None) -> int:
     jax.config.update("jax_enable_x64", True)  # the application, not the library, sets x64
     cache = compile_cache(args)
     if args.command == "reproduce":
+        from .errors import ShapesError
         from .reproduce import run
 
         out = args.out or f"reproduce_{args.mode}"
-        report = run(out, args.mode, seed=args.seed, stages=args.stages, force=args.force,
-                     show_progress=False if args.no_progress else None)
+        try:
+            report = run(out, args.mode, seed=args.seed, stages=args.stages, force=args.force,
+                         show_progress=False if args.no_progress else None)
+        except ShapesError as err:
+            print(f"numpyro-shapes reproduce: error: {err}", file=sys.stderr)
+            return 2
         counts = {}
         for c in report.claims:
             counts[c.verdict] = counts.get(c.verdict, 0) + 1

@@ -164,7 +164,7 @@ def galaxy_model(
 
     Raises:
         ShapesValueError: bad ``free``, both/neither of ``flux``/``peak``, ``noise_sigma``
-            not > 0, a NaN pixel, a fixed ``|e| >= 1`` or ``size <= 0``.
+            not > 0, a NaN pixel, a fixed ``|e| >= 1``, ``size <= 0``, ``flux <= 0`` or ``peak <= 0``.
         ShapesShapeError: image not 2-D/3-D, or ``noise_sigma``/``mask`` not broadcasting to
             the stamp.
     """
@@ -271,9 +271,9 @@ def _validate(image, noise_sigma, shape, mask, e_fixed, size, flux, peak, psf_si
     if not isinstance(size, Distribution):
         check_positive("size", size)
     if flux is not None and not isinstance(flux, Distribution):
-        check_finite("flux", flux)
+        check_positive("flux", flux)
     if peak is not None:
-        check_finite("peak", peak)
+        check_positive("peak", peak)
     check_positive("psf_sigma", psf_sigma, allow_none=True)
     check_positive("pixel_scale", pixel_scale)
 

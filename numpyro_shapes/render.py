@@ -575,7 +575,7 @@ def gaussian_image(
     if is_concrete(e, size, flux, center, psf_sigma):
         check_ellipticity("e", e)
         check_positive("size", size)
-        check_finite("flux", flux)
+        check_finite("flux", flux)  # any finite flux: the image is linear in it, and a latent flux site may be sampled < 0
         check_positive("psf_sigma", psf_sigma, allow_none=True)
         if center is not None:
             check_finite("center", center)

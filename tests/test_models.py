@@ -177,3 +177,17 @@ def test_model_errors(key):
         log_density(galaxy_model, (), dict(image=image, noise_sigma=sigma, flux=FLUX, free="e1", e_fixed=(0.0, 1.0)), {"e1": 0.0})
     with pytest.raises(ShapesValueError, match="size"):
         run(image=image, noise_sigma=sigma, flux=FLUX, size=-1.0)
+
+
+@pytest.mark.parametrize("over", [dict(flux=-1.0), dict(flux=0.0), dict(peak=-1.0), dict(peak=0.0)])
+def test_non_positive_flux_or_peak_is_refused_by_the_model_and_the_fit(key, over):
+    """A fixed flux or peak must be > 0: a typed error naming it, from the model and from
+    ``fit_map`` (before anything is fitted), never a ``CONVERGED`` fit of a negative galaxy."""
+    from numpyro_shapes import fit_map
+
+    image, sigma = _image(key)
+    (name,) = over
+    with pytest.raises(ShapesValueError, match=f"{name} must be finite and > 0"):
+        log_density(galaxy_model, (), dict(image=image, noise_sigma=sigma, **over), {"e": jnp.zeros(2)})
+    with pytest.raises(ShapesValueError, match=f"{name} must be finite and > 0"):
+        fit_map(galaxy_model, image[None], noise_sigma=sigma, method="fast", **over)

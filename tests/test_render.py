@@ -914,6 +914,7 @@ def test_ellipticity_outside_unit_disk(e):
         (dict(center=np.array([np.nan, 5.0])), ShapesValueError, ["center", "finite"]),
         (dict(center=np.array([5.0, 5.0, 1.0])), ShapesShapeError, ["center"]),
         (dict(quad_order=0), ShapesValueError, ["quad_order"]),
+        (dict(flux=np.nan), ShapesValueError, ["flux", "finite"]),
     ],
 )
 def test_typed_errors_name_the_argument(over, exc, names):

@@ -74,6 +74,21 @@ def test_runner_rejects_bad_arguments(tmp_path):
         runner.run(tmp_path, "tiny", stages=["nope"], log=None)
 
 
+def test_unusable_out_is_a_typed_error_and_exit_2(tmp_path, capsys):
+    """``--out`` under a regular file: a ShapesValueError naming ``out`` from the runner, and
+    exit status 2 with a one-line message (no traceback) from the command line."""
+    from numpyro_shapes import cli
+    from numpyro_shapes.errors import ShapesValueError
+
+    blocker = tmp_path / "a_file"
+    blocker.write_text("not a folder")
+    with pytest.raises(ShapesValueError, match="out"):
+        runner.run(blocker / "sub", "tiny", log=None)
+    assert cli.main(["reproduce", "--tiny", "--out", str(blocker / "sub"), "--no-progress", "--no-compile-cache"]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("numpyro-shapes reproduce: error: out:") and "Traceback" not in err
+
+
 def test_verdict_rule():
     assert verdict_from_interval(1.0, 0.1, 0.5, 1.5) == "agrees"
     assert verdict_from_interval(3.0, 0.1, 0.5, 1.5) == "disagrees"

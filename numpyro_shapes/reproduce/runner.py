@@ -20,6 +20,7 @@ from typing import Callable, NamedTuple, Sequence
 
 import numpy as np
 
+from ..errors import ShapesValueError
 from ._common import MODES, VERDICTS, Claim, Config
 
 __all__ = ["STAGES", "StageResult", "Report", "run", "write_claims"]
@@ -164,8 +165,11 @@ def run(out: str | os.PathLike = "reproduce_out", mode: str | Config = "quick", 
 
     out = Path(out)
     cache, figdir = out / "cache", out / "figures"
-    cache.mkdir(parents=True, exist_ok=True)
-    figdir.mkdir(parents=True, exist_ok=True)
+    try:
+        cache.mkdir(parents=True, exist_ok=True)
+        figdir.mkdir(parents=True, exist_ok=True)
+    except OSError as err:  # a file in the path, no permission, a read-only disk
+        raise ShapesValueError(f"out: cannot create the output folder {str(out)!r} ({err.strerror or err})") from None
 
     results = []
     for name in names:
