@@ -127,11 +127,17 @@ def lapack_serialised() -> bool:
     forced = os.environ.get(_SERIAL_ENV)
     if forced in ("0", "1"):
         return forced == "1"
+    return jax.default_backend() == "cpu" and deadlocking_jaxlib()
+
+
+def deadlocking_jaxlib() -> bool:
+    """Whether the installed jaxlib is in :data:`DEADLOCKING_JAXLIB` (read from its version alone,
+    without starting a backend)."""
     import jaxlib
 
     version = tuple(int(p) for p in jaxlib.__version__.split(".")[:2] if p.isdigit())
     first, last = DEADLOCKING_JAXLIB
-    return jax.default_backend() == "cpu" and first <= version < last
+    return first <= version < last
 
 
 def _closed_jaxprs(value: Any) -> list:

@@ -51,15 +51,10 @@ REPRO = textwrap.dedent(
 
 
 def _serialised_by_default() -> bool:
-    """Whether this jaxlib's CPU default is already the serialised mode (``_xla.DEADLOCKING_JAXLIB``),
-    read from the version alone, as ``_xla.lapack_serialised`` does, without starting a backend."""
-    import jaxlib
-
+    """Whether this jaxlib's CPU default is already the serialised mode (no backend started)."""
     from numpyro_shapes import _xla
 
-    version = tuple(int(p) for p in jaxlib.__version__.split(".")[:2] if p.isdigit())
-    first, last = _xla.DEADLOCKING_JAXLIB
-    return os.environ.get("NUMPYRO_SHAPES_SERIAL_LAPACK") is None and first <= version < last
+    return os.environ.get("NUMPYRO_SHAPES_SERIAL_LAPACK") is None and _xla.deadlocking_jaxlib()
 
 
 #: "1" (forced on) is a second configuration only where the default is not already it.

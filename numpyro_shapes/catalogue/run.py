@@ -101,9 +101,9 @@ def _run_part(task: dict) -> dict:
     if task.get("enable_x64"):
         jax.config.update("jax_enable_x64", True)
     if task.get("compile_cache"):
-        jax.config.update("jax_compilation_cache_dir", task["compile_cache"])
-        jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
-        jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
+        from .._xla import enable_compilation_cache
+
+        enable_compilation_cache(task["compile_cache"])
     import pyarrow.parquet as pq
 
     c, start, stop = task["chunk"], task["start"], task["stop"]
@@ -269,11 +269,9 @@ def run_catalogue(
     todo_rows = sum(min(n, (c + 1) * cs) - c * cs for c in todo)
     cache = str(Path(compile_cache).resolve()) if compile_cache is not None else None
     if cache is not None and not distributed:
-        import jax
+        from .._xla import enable_compilation_cache
 
-        jax.config.update("jax_compilation_cache_dir", cache)
-        jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
-        jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
+        enable_compilation_cache(cache)
     base = {"source": source, "config": _config_json(config), "parts": str(parts.resolve()),
             "enable_x64": distributed, "compile_cache": cache if distributed else None}
     tasks = ({**base, "chunk": c, "start": c * cs, "stop": min(n, (c + 1) * cs)} for c in todo)  # lazy: 10^6 chunks are fine
