@@ -54,12 +54,14 @@ nav:
   - Posterior vs MAP: posterior.md
   - Hierarchical shear: hierarchical.md
   - Beyond the paper: beyond_paper.md
+  - Realistic galaxies: realistic.md
   - Running on a survey: survey.md
   - Performance log: performance.md
   - Architecture: architecture.md
   - API reference:
       - api/index.md
       - api/render.md
+      - api/profiles.md
       - api/distributions.md
       - api/models.md
       - api/fit.md

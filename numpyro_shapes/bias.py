@@ -839,25 +839,49 @@ def _terms_runner(spec, order: int):
     return lambda flat, sigma: fn(flat, sigma, traced)
 
 
-#: Working-set budget (array elements) of one chunk of multivariate second-order terms.
-_EXPANSION_BUDGET = 25_000_000
+#: Working-set budget (array elements, pixels included) of one chunk of multivariate
+#: second-order terms: 128 rows for the paper's 2-free 10 x 10 stamps (``docs/performance.md``).
+_EXPANSION_BUDGET = 6_400_000
+
+#: Fewest rows in a chunk of second-order terms (below it the per-call overhead dominates).
+_EXPANSION_MIN_CHUNK = 16
 
 
-def _expansion_batch(k: int, batch_size: int) -> int:
-    r"""Chunk length for order-2 terms of ``k`` parameters: the expectation evaluates the series
-    at up to $D^2 + D + 1$ points with $k^4$-element intermediates ($D \le k + k(k+1)/2$)."""
+def _expansion_batch(k: int, n_pix: int, batch_size: int) -> int:
+    r"""Chunk length for order-2 terms of ``k`` parameters on ``n_pix``-pixel stamps: the
+    expectation evaluates the series at up to $D^2 + D + 1$ points ($D \le k + k(k+1)/2$
+    distinct multi-indices), each with $k^4 N_\mathrm{pix}$-element derivative arrays, so a
+    chunk holds about $(D^2 + D + 1)\,k^4 N_\mathrm{pix}$ elements per row; the largest power of
+    two within :data:`_EXPANSION_BUDGET`, at least :data:`_EXPANSION_MIN_CHUNK`. A chunk larger
+    than the cache costs more per row, not less (4096 rows of 2-free terms were twice as slow per
+    row as 128), and the per-row cost stays constant however many rows there are."""
     if k == 1:
         return batch_size
     d = n_distinct_multi_indices(k, SPAN_ORDER)
-    return int(max(1, min(batch_size, _EXPANSION_BUDGET // ((d * d + d + 1) * k**4))))
+    rows = _EXPANSION_BUDGET // max((d * d + d + 1) * k**4 * max(int(n_pix), 1), 1)
+    rows = 1 << max(int(rows), 1).bit_length() - 1
+    return int(max(1, min(batch_size, max(_EXPANSION_MIN_CHUNK, rows))))
 
 
 def _batched_terms(spec, flat: jax.Array, sigma: jax.Array, order: int, batch_size: int = 4096):
     """Bias terms of ``spec``'s model at each row of ``flat`` (noise ``sigma`` per row), in chunks."""
     flat = jnp.asarray(flat)
     if order == 2:
-        batch_size = _expansion_batch(flat.shape[-1], batch_size)
+        batch_size = _expansion_batch(flat.shape[-1], _stamp_pixels(spec, sigma), batch_size)
     return map_chunks(_terms_runner(spec, order), (flat, jnp.asarray(sigma)), batch_size)
+
+
+def _stamp_pixels(spec, sigma) -> int:
+    """Elements of the model's observation site (``image``), from an abstract trace with the
+    first row's noise: shapes only, nothing computed or compiled."""
+    template = {n: jnp.zeros(s) for n, s in zip(spec.names, spec.shapes)}
+    sigma0 = jax.ShapeDtypeStruct(np.shape(sigma)[1:], jnp.result_type(float))
+
+    def obs_shape(p, sig):
+        tr = _trace(spec.model, p, "image", noise_sigma=sig, **spec.model_kwargs)
+        return tr["image"]["value"] if "image" in tr else jnp.zeros(())
+
+    return max(1, int(np.prod(jax.eval_shape(obs_shape, template, sigma0).shape)))
 
 
 def correct(fit: MapFit, order: int = 1) -> Corrected:

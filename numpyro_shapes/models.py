@@ -45,6 +45,7 @@ from .errors import (
     check_positive,
     is_concrete,
 )
+from .profiles import Mixture, check_sersic_n, mixture_flux_from_peak, mixture_image, mixture_quad_orders, profile_mixture
 from .render import DEFAULT_QUAD_ORDER, flux_from_peak, gaussian_image, quad_order_for
 
 __all__ = ["galaxy_model", "render_mean", "FREE_CHOICES"]
@@ -62,8 +63,9 @@ def render_mean(
     shape: Sequence[int],
     psf_sigma: float | None = None,
     pixel_scale: float = 1.0,
-    quad_order: int = DEFAULT_QUAD_ORDER,
+    quad_order: int | tuple[int, ...] = DEFAULT_QUAD_ORDER,
     render_dtype: str | None = None,
+    mixture: Mixture | None = None,
 ) -> jax.Array:
     """Model image for any batch of galaxies (broadcast over leading axes).
 
@@ -78,6 +80,10 @@ def render_mean(
         pixel_scale: pixel size.
         quad_order: Gauss–Legendre nodes per pixel (static).
         render_dtype: ``compute_dtype`` of :func:`~numpyro_shapes.render.gaussian_image`.
+        mixture: ``None`` (the paper's Gaussian, ``size`` = $r$) or a
+            :class:`~numpyro_shapes.profiles.Mixture` rendered by
+            :func:`~numpyro_shapes.profiles.mixture_image` (``size`` = half-light radius,
+            ``psf_sigma`` a Gaussian PSF; ``quad_order`` may then be one per component).
 
     Returns:
         ``(..., ny, nx)`` pixel-integrated model images.
@@ -86,6 +92,11 @@ def render_mean(
     c0 = jnp.array([0.5 * nx * pixel_scale, 0.5 * ny * pixel_scale])
 
     def one(e_, s_, f_, c_):
+        if mixture is not None:
+            return mixture_image(
+                e_, s_, f_, mixture, shape=(ny, nx), center=c0 + c_, psf=psf_sigma,
+                pixel_scale=pixel_scale, quad_order=quad_order, compute_dtype=render_dtype,
+            )
         return gaussian_image(
             e_, s_, f_, shape=(ny, nx), center=c0 + c_, psf_sigma=psf_sigma,
             pixel_scale=pixel_scale, quad_order=quad_order, compute_dtype=render_dtype,
@@ -116,10 +127,12 @@ def galaxy_model(
     psf_sigma: float | None = None,
     pixel_scale: float = 1.0,
     mask: jax.Array | None = None,
-    quad_order: int | None = None,
+    quad_order: int | tuple[int, ...] | None = None,
     render_dtype: str | None = None,
+    profile: str | Mixture = "gauss",
+    sersic_n: float | None = None,
 ) -> None:
-    r"""Elliptical-Gaussian galaxy with Gaussian pixel noise, as a NumPyro model.
+    r"""Elliptical galaxy (Gaussian by default, or a Gaussian-mixture profile) with Gaussian pixel noise, as a NumPyro model.
 
     ``image=None`` simulates (the ``image`` site is sampled); ``image=x`` conditions on ``x``.
     Works with ``numpyro.handlers`` (seed, trace, condition, substitute), ``Predictive``,
@@ -161,6 +174,14 @@ def galaxy_model(
             float64). ``"float32"`` is a cheaper approximation (~1e-7 of the peak pixel) for
             the Gauss–Newton steps of a fit only:
             ``fit_map(..., method="fast", coarse_kwargs={"render_dtype": "float32"})``.
+        profile: ``"gauss"`` (default: the paper's Gaussian, ``size`` is its $r$, rendered by
+            :func:`~numpyro_shapes.render.gaussian_image` as always), ``"exp"``, ``"dev"``,
+            ``"sersic"`` (with ``sersic_n``), or a :class:`~numpyro_shapes.profiles.Mixture`.
+            For these ``size`` is the circularised half-light radius, the galaxy is
+            ``galsim.Sersic(n, half_light_radius=size).shear(e1=, e2=)`` as a Gaussian mixture
+            (:func:`~numpyro_shapes.profiles.mixture_image`; ``docs/realistic.md``), and ``peak``
+            is the central surface brightness of the mixture.
+        sersic_n: Sérsic index in ``[0.5, 6]``, for ``profile="sersic"`` only.
 
     Raises:
         ShapesValueError: bad ``free``, both/neither of ``flux``/``peak``, ``noise_sigma``
@@ -177,8 +198,9 @@ def galaxy_model(
         )
     shape = _stamp_shape(image, noise_sigma, shape)
     _validate(image, noise_sigma, shape, mask, e_fixed, size, flux, peak, psf_sigma, pixel_scale)
+    mixture = _profile_mixture(profile, sersic_n)
     if quad_order is None:
-        quad_order = _default_quad_order(size, psf_sigma, pixel_scale)
+        quad_order = _default_quad_order(size, psf_sigma, pixel_scale, mixture)
 
     # --- ellipticity -------------------------------------------------------------------
     if free == "e":
@@ -200,7 +222,9 @@ def galaxy_model(
 
     # --- nuisance parameters -----------------------------------------------------------
     r = _site_or_value("size", size)
-    if peak is not None:
+    if peak is not None and mixture is not None:
+        s_t = mixture_flux_from_peak(r, mixture, jnp.asarray(peak))
+    elif peak is not None:
         s_t = flux_from_peak(e, r, jnp.asarray(peak))
     else:
         s_t = _site_or_value("flux", flux)
@@ -213,7 +237,7 @@ def galaxy_model(
         jnp.broadcast_to(s_t, batch),
         jnp.broadcast_to(xc, batch + (2,)),
         shape=shape, psf_sigma=psf_sigma, pixel_scale=pixel_scale, quad_order=quad_order,
-        render_dtype=render_dtype,
+        render_dtype=render_dtype, mixture=mixture,
     )
 
     # --- observation -------------------------------------------------------------------
@@ -227,6 +251,11 @@ def galaxy_model(
 #: (``coarse_kwargs="auto"``): 4 Gauss–Legendre nodes per pixel. The exact-Hessian steps and the
 #: diagnosis render with the model as given, so the mode is the model's own (``docs/api/fit.md``).
 galaxy_model.coarse_kwargs = {"quad_order": 4}
+
+#: Model arguments of the fast path's global-mode screen (``fit_map(screen_gap=...)``): the
+#: objective on a grid of ellipticities needs only its basins, not its value to rounding, and
+#: 2 Gauss–Legendre nodes per pixel cost about half the 4 of ``coarse_kwargs``.
+galaxy_model.screen_kwargs = {"quad_order": 2}
 
 
 def _stamp_shape(image, noise_sigma, shape) -> tuple[int, int]:
@@ -278,10 +307,30 @@ def _validate(image, noise_sigma, shape, mask, e_fixed, size, flux, peak, psf_si
     check_positive("pixel_scale", pixel_scale)
 
 
-def _default_quad_order(size, psf_sigma, pixel_scale) -> int:
-    """Nodes enough for every |e| <= 0.95 at a fixed, concrete size; else the default."""
+def _profile_mixture(profile, sersic_n) -> Mixture | None:
+    """``None`` for the paper's Gaussian (``profile="gauss"``), else the profile's mixture."""
+    if isinstance(profile, Mixture):
+        if sersic_n is not None:
+            raise ShapesValueError(f"sersic_n applies to profile='sersic' only, got a Mixture and sersic_n={sersic_n!r}")
+        return profile
+    if isinstance(profile, str) and profile == "gauss" and sersic_n is None:
+        return None
+    if isinstance(profile, str) and profile != "sersic" and sersic_n is not None:
+        raise ShapesValueError(f"sersic_n applies to profile='sersic' only, got profile={profile!r}, sersic_n={sersic_n!r}")
+    if isinstance(profile, str) and profile == "sersic":
+        check_sersic_n("sersic_n", sersic_n)
+    return profile_mixture(profile, sersic_n)
+
+
+def _default_quad_order(size, psf_sigma, pixel_scale, mixture=None) -> int | tuple[int, ...]:
+    """Nodes enough for every |e| <= 0.95 at a fixed, concrete size (per component for a
+    mixture); else the default."""
     if isinstance(size, Distribution) or not is_concrete(size, psf_sigma):
         return DEFAULT_QUAD_ORDER
     worst = np.array([[0.95, 0.0], [0.0, 0.95], [0.95 / np.sqrt(2.0), 0.95 / np.sqrt(2.0)]])
     sizes = np.broadcast_to(np.min(np.asarray(size, float)), (3,))
+    if mixture is not None:
+        if not is_concrete(mixture):
+            return DEFAULT_QUAD_ORDER
+        return mixture_quad_orders(worst, sizes, mixture, psf_sigma, pixel_scale=pixel_scale)
     return quad_order_for(worst, sizes, psf_sigma=psf_sigma, pixel_scale=pixel_scale)

@@ -68,8 +68,10 @@ __all__ = [
     "peak_from_flux",
     "stamp_center",
     "gaussian_image",
+    "gaussian_image_cov",
     "surface_brightness",
     "quad_order_for",
+    "quad_order_for_cov",
     "ContinuumNodes",
     "continuum_nodes",
     "gaussian_continuum",
@@ -612,6 +614,104 @@ def gaussian_image(
     valid = (jnp.sum(e**2) < 1.0) & (jnp.asarray(size) > 0)
     if psf_sigma is not None:
         valid = valid & (jnp.asarray(psf_sigma) > 0)
+    return jnp.where(valid, flux * img, jnp.nan)
+
+
+def _cov_width(cxx, cyy, cxy) -> float:
+    """Smallest length scale (pixels) of the quadrature integrand for covariances in pixel units
+    (numpy; the same measure as :func:`_integrand_width`)."""
+    cxx, cyy, cxy = (np.asarray(v, float).reshape(-1) for v in (cxx, cyy, cxy))
+    cqq = np.maximum(cxx, cyy)
+    det = cxx * cyy - cxy**2
+    sweep = np.sqrt(np.maximum(det, 0.0) * cqq) / np.maximum(np.abs(cxy), 1e-300)
+    return float(np.min(np.minimum(np.sqrt(cqq), sweep)))
+
+
+def quad_order_for_cov(cov: jax.Array, *, pixel_scale: float = 1.0) -> int:
+    """Gauss–Legendre nodes per pixel for a Gaussian of covariance ``cov`` (``(..., 2, 2)``,
+    ordered (x, y), units of ``pixel_scale``; the narrowest decides): the rule of
+    :func:`quad_order_for`, ``ceil(1.5 / w) + 6`` capped at :data:`MAX_QUAD_ORDER`."""
+    c = np.asarray(cov, float).reshape(-1, 2, 2) / float(pixel_scale) ** 2
+    w = _cov_width(c[:, 0, 0], c[:, 1, 1], c[:, 0, 1])
+    return int(min(MAX_QUAD_ORDER, math.ceil(1.5 / w) + 6))
+
+
+def gaussian_image_cov(
+    cov: jax.Array,
+    flux: jax.Array,
+    *,
+    shape: Sequence[int] = (10, 10),
+    center: jax.Array | None = None,
+    pixel_scale: float = 1.0,
+    quad_order: int | None = None,
+    custom_derivatives: bool = True,
+    compute_dtype: str | None = None,
+) -> jax.Array:
+    r"""Pixel-integrated Gaussian of a given covariance, ``image[y, x]``:
+    $P_{yx} = \int_\text{pixel} S\,\mathcal{N}(\mathbf{x}; \mathbf{x}_c, C)\, d^2x$.
+
+    The same integrator (and derivative rules, to any order) as :func:`gaussian_image`, which
+    is this function at $C = Q(e, r) + \sigma_\mathrm{psf}^2\mathbb{1}$; used for the
+    components of a Gaussian mixture (:func:`numpyro_shapes.profiles.mixture_image`).
+
+    Args:
+        cov: ``(2, 2)`` symmetric positive-definite covariance, ordered (x, y), in units of
+            ``pixel_scale`` squared.
+        flux: total flux $S$.
+        shape: ``(ny, nx)``.
+        center: centroid ``(x, y)`` in pixel-edge coordinates (units of ``pixel_scale``);
+            default :func:`stamp_center`.
+        pixel_scale: pixel size (> 0).
+        quad_order: Gauss–Legendre nodes per pixel (static); default from
+            :func:`quad_order_for_cov` when ``cov`` is concrete, else :data:`DEFAULT_QUAD_ORDER`.
+        custom_derivatives: as in :func:`gaussian_image`.
+        compute_dtype: as in :func:`gaussian_image`.
+
+    Returns:
+        ``(ny, nx)`` pixel fluxes; NaN where ``cov`` is not positive definite (under ``jit``).
+
+    Raises:
+        ShapesValueError: for a concrete ``cov`` that is not a finite, symmetric,
+            positive-definite ``(2, 2)`` matrix, a non-finite flux or a bad ``shape``.
+    """
+    ny, nx = _check_shape(shape)
+    if not (isinstance(pixel_scale, (int, float)) and pixel_scale > 0):
+        check_positive("pixel_scale", pixel_scale)
+    if is_concrete(cov, flux, center):
+        if np.shape(cov) != (2, 2):
+            raise ShapesShapeError(f"cov must have shape (2, 2) for one Gaussian (vmap for many), got {np.shape(cov)}")
+        check_finite("cov", cov)
+        c = np.asarray(cov, float)
+        if c[0, 1] != c[1, 0] or not (c[0, 0] > 0 and c[0, 0] * c[1, 1] - c[0, 1] ** 2 > 0):
+            raise ShapesValueError(f"cov must be symmetric positive definite, got {c.tolist()}")
+        check_finite("flux", flux)
+        if center is not None:
+            check_finite("center", center)
+            if np.shape(center) != (2,):
+                raise ShapesShapeError(f"center must be (x, y), shape (2,), got {np.shape(center)}")
+        if quad_order is None:
+            quad_order = quad_order_for_cov(c, pixel_scale=pixel_scale)
+    if quad_order is None:
+        quad_order = DEFAULT_QUAD_ORDER
+    quad_order = int(quad_order)
+    if quad_order < 1:
+        raise ShapesValueError(f"quad_order must be >= 1, got {quad_order}")
+    cov = jnp.asarray(cov)
+    out_dtype = jnp.result_type(cov, float)
+    try:
+        dtype = out_dtype if compute_dtype is None else jnp.dtype(compute_dtype)
+    except TypeError:
+        dtype = None
+    if dtype is None or not jnp.issubdtype(dtype, jnp.floating):
+        raise ShapesValueError(f"compute_dtype must be a floating type (e.g. 'float32'), got {compute_dtype!r}")
+    cov_pix = (cov / pixel_scale**2).astype(dtype)
+    if center is None:
+        c_pix = jnp.array([0.5 * nx, 0.5 * ny], dtype=dtype)
+    else:
+        c_pix = (jnp.asarray(center) / pixel_scale).astype(dtype)
+    n = max(ny, nx)
+    img = _render_square(cov_pix, c_pix, n, quad_order, bool(custom_derivatives))[:ny, :nx].astype(out_dtype)
+    valid = (cov[0, 0] > 0) & (cov[0, 0] * cov[1, 1] - cov[0, 1] * cov[1, 0] > 0)
     return jnp.where(valid, flux * img, jnp.nan)
 
 

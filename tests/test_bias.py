@@ -293,9 +293,10 @@ def test_fit_and_correct_is_fit_map_then_correct(key):
     st = sims.noisy_stamps(key, sims.population(jax.random.PRNGKey(7), 24), snr=15.0)
     img = np.array(st.image)
     img[5, 2, 2] = np.nan
-    # too few steps for every galaxy: some rows go to the robust fallback
+    # too few steps for every galaxy: some rows go to the robust fallback (and stay its rows:
+    # with the global-mode screen on, the fallback's converged modes become fast rows)
     kw = dict(noise_sigma=st.noise_sigma, flux=FLUX, prior=EllipticityPrior(0.3), method="fast", iterations=4,
-              exact_steps=2, nan_policy="flag", batch_size=32)
+              exact_steps=2, nan_policy="flag", batch_size=32, screen_gap=None)
     fit1, cor1 = fit_and_correct(galaxy_model, img, **kw)
     fit0 = fit_map(galaxy_model, img, **kw)
     cor0 = correct(fit0)

@@ -140,7 +140,7 @@ def test_npz_one_row_per_object_with_named_status(reference, data):
             assert np.isnan(t.column(col).to_numpy()[5])
         others = np.delete(np.arange(N), 5)
         assert np.all(status[others] == 0) and np.all(valid[others])
-        assert summary.status_counts[est] == {"CONVERGED": N - 1, "MAX_ITERATIONS": 0, "NON_FINITE": 1, "ON_BOUNDARY": 0, "NOT_A_MAXIMUM": 0}
+        assert summary.status_counts[est] == {"CONVERGED": N - 1, "MAX_ITERATIONS": 0, "NON_FINITE": 1, "ON_BOUNDARY": 0, "NOT_A_MAXIMUM": 0, "MULTIMODAL": 0}
         # corrected = raw - noise bias (- prior term for the MAP), row by row
         raw, cor, b = (t.column(f"{est}_e1{s}").to_numpy()[others] for s in ("", "_corr", "_bias"))
         prior = t.column("map_e1_bias_prior").to_numpy()[others] if est == "map" else 0.0

@@ -446,10 +446,11 @@ def test_bad_and_extreme_inputs_give_flags_or_typed_errors(key):
 
 def test_fast_path_fallback_refits_the_failures_with_the_robust_path():
     """nu=10 MLE: stamps the fast path leaves unconverged are refitted robustly, so the
-    statuses with fallback equal the robust path's and no galaxy is lost or reordered."""
+    statuses with fallback equal the robust path's and no galaxy is lost or reordered (without
+    the global-mode screen, which would also screen the robust modes: tests/test_global_mode.py)."""
     n = 60
     st = sims.noisy_stamps(jax.random.PRNGKey(11), jnp.tile(E_REF, (n, 1)), snr=10.0)
-    kw = dict(noise_sigma=st.noise_sigma, flux=FLUX, free="e1", iterations=3, exact_steps=1)
+    kw = dict(noise_sigma=st.noise_sigma, flux=FLUX, free="e1", iterations=3, exact_steps=1, screen_gap=None)
     bare = fit_map(galaxy_model, st.image, method="fast", fallback=False, **kw)
     redo = np.flatnonzero(~np.asarray(bare.converged))
     assert 0 < redo.size < n  # the test exercises the fallback

@@ -28,7 +28,7 @@ OLD_NAMES = (
 ).split()
 
 #: The package's modules in import order: each imports (within the package) only earlier ones.
-ORDER = ("results", "moments", "problem", "status", "robust", "fast", "chunks", "runners", "api")
+ORDER = ("results", "moments", "problem", "status", "screen", "robust", "fast", "chunks", "runners", "api")
 
 
 def test_every_name_of_the_old_module_is_importable_from_the_package():
@@ -68,7 +68,7 @@ def test_fit_map_signature_is_unchanged():
         ("radii", (0.25, 0.5, 0.75, 0.9, 0.97)), ("n_angles", 8), ("n_starts", 3), ("maxiter", 50), ("gtol", 1e-5),
         ("newton_steps", None), ("tol", 1e-16), ("boundary", 1e-3), ("edge_radii", (0.99, 0.995, 0.999)), ("batch_size", "auto"),
         ("key", None), ("nan_policy", "raise"), ("method", "robust"), ("iterations", None), ("exact_steps", 3), ("quick", "auto"),
-        ("fallback", True), ("coarse_kwargs", "auto"), ("model_kwargs", inspect.Parameter.empty),
+        ("fallback", True), ("coarse_kwargs", "auto"), ("screen_gap", 5.0), ("model_kwargs", inspect.Parameter.empty),
     ]
     assert [(p.name, p.default) for p in sig.parameters.values()] == expected
     assert list(fit_mod.FitOptions._fields) == [n for n, _ in expected[3:-1]]

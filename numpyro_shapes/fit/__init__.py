@@ -34,6 +34,7 @@ The package, one idea per module (imports flow down this list, never up):
 * ``problem``: one galaxy as an optimisation problem (latent sites, objective, candidate
   starts) and :func:`gaussian_observation`;
 * ``status``: the diagnosis (status code, gradient norm, Newton decrement);
+* ``screen``: the fast path's global-mode screen (a grid of ellipticities at the mode);
 * ``robust`` and ``fast``: the two fitting paths (``method="robust"`` and ``"fast"``);
 * ``chunks``: chunked, threaded execution (:func:`map_chunks`, :func:`auto_batch_size`,
   :func:`~numpyro_shapes.fit.chunks.default_threads`);
@@ -41,19 +42,20 @@ The package, one idea per module (imports flow down this list, never up):
 * ``api``: :func:`fit_map`.
 """
 
-from . import api, chunks, fast, moments, problem, results, robust, runners, status  # noqa: F401 (the modules, by name)
+from . import api, chunks, fast, moments, problem, results, robust, runners, screen, status  # noqa: F401 (the modules, by name)
 from .api import fit_map
 from .chunks import MIN_CHUNK, auto_batch_size, chunk_size, default_threads, map_chunks
 from .moments import Moments, adaptive_moments, image_moments, moments_ellipticity
 from .problem import GaussianObservation, gaussian_observation
 from .results import ELLIPTICITY_SITES, FitSpec, FitStatus, MapFit
 from .robust import START_GROUP
+from .screen import SCREEN_ANGLES, SCREEN_RADII, SCREEN_RADIUS, ScreenGrid, ScreenResult, rival_basin, screen_grid
 
 # the intermediate results, settings and private helpers, importable from the package as from
 # the module it replaces (the caches are the very objects the modules use)
 from .api import FitOptions, FitRun, _auto_coarse, _batch, _Batch, _fit_map, _fit_with, _quick_schedule  # noqa: F401
 from .chunks import _AUTO_BATCH_BUDGET, _FALLBACK_CHUNK, _REFIT_CHUNK, _WARM, Runner, _chunk_length, _run_chunks, _set_rows  # noqa: F401
-from .fast import _F_SLACK, FastFit, FastSettings, _fast_path_refusal, _fit_one_fast, _LMState, _no_worse, _Terms  # noqa: F401
+from .fast import _F_SLACK, RIVAL_START, FastFit, FastSettings, _fast_path_refusal, _fit_one_fast, _LMState, _no_worse, _Terms  # noqa: F401
 from .problem import _abstract_sites, _candidates, _flat_inverse, _holds_tracer, _latent_sites, _Problem, _problem  # noqa: F401
 from .problem import _spec_of, _unwrap_normal  # noqa: F401
 from .results import GalaxyFit  # noqa: F401
@@ -80,4 +82,8 @@ __all__ = [
     "default_threads",
     "START_GROUP",
     "GaussianObservation",
+    "screen_grid",
+    "rival_basin",
+    "ScreenGrid",
+    "ScreenResult",
 ]

@@ -13,9 +13,9 @@ import numpy as np
 
 from ..errors import ShapesShapeError, ShapesValueError, check_image, check_integer, check_positive, require_x64
 from .chunks import _FALLBACK_CHUNK, _REFIT_CHUNK, _run_chunks, _set_rows, auto_batch_size
-from .fast import FastSettings
+from .fast import FastFit, FastSettings
 from .problem import _spec_of
-from .results import FitStatus, MapFit
+from .results import ELLIPTICITY_SITES, FitStatus, MapFit
 from .robust import RobustSettings
 from .runners import _check_fixed_scale, _runner
 
@@ -43,6 +43,7 @@ def fit_map(
     quick: tuple[int, int] | str | None = "auto",
     fallback: bool = True,
     coarse_kwargs: dict | str | None = "auto",
+    screen_gap: float | None = 5.0,
     **model_kwargs: Any,
 ) -> MapFit:
     r"""Mode of the posterior (or likelihood) of ``model`` for one stamp or a batch.
@@ -79,8 +80,9 @@ def fit_map(
             ``n_starts``, Newton polish and the edge probe, for any model. ``"fast"``: for a
             Gaussian observation site with a fixed noise scale only: two starts (moments,
             round), ``iterations`` Levenberg–Marquardt steps on forward-mode Jacobians (the
-            last ``exact_steps`` with the exact Hessian) and the same diagnosis (no grid, no
-            edge probe); about ten times faster, meant for large catalogues at S/N ≳ 15.
+            last ``exact_steps`` with the exact Hessian), the same diagnosis (no edge probe)
+            and the global-mode screen (``screen_gap``); many times faster, for large
+            catalogues.
         iterations: steps of ``method="fast"`` (default 8 for up to two free parameters,
             else 16), the last ``exact_steps`` of them with the exact Hessian.
         exact_steps: exact-Hessian (Newton) steps at the end of ``method="fast"``.
@@ -103,6 +105,16 @@ def fit_map(
             ``coarse_kwargs`` attribute (``galaxy_model`` has ``{"quad_order": 4}``), unless
             ``model_kwargs`` sets any of those arguments itself, ``method`` is not ``"fast"``
             or ``exact_steps`` is 0; ``None``: no coarse steps.
+        screen_gap: with ``method="fast"``, the global-mode screen
+            (:mod:`~numpyro_shapes.fit.screen`): at each converged mode the objective is
+            evaluated on a grid of ellipticities (spacing 0.15) with the other parameters at
+            the mode; a grid local minimum away from the mode whose objective is within
+            ``screen_gap`` (log-density units) of the mode's gets a fast fit of its own, and the
+            higher mode wins. Two converged modes of equal density, or a second fit that does
+            not converge, flag the galaxy ``MULTIMODAL`` (refitted by the robust path with
+            ``fallback``). The grid is evaluated with the model's ``screen_kwargs`` attribute
+            as model arguments (``galaxy_model``: ``{"quad_order": 2}``), unless
+            ``model_kwargs`` sets any of them. ``None`` switches the screen off.
         **model_kwargs: fixed arguments of ``model`` (``flux=``, ``prior=``, ``free=``, ...).
 
     Returns:
@@ -139,6 +151,7 @@ class FitOptions(NamedTuple):
     quick: Any
     fallback: bool
     coarse_kwargs: Any
+    screen_gap: float | None
 
 
 class FitRun(NamedTuple):
@@ -241,8 +254,20 @@ def _fit_map(at_mode, model, images, noise_sigma, model_kwargs, opts: FitOptions
         coarse = tuple(sorted(dict(coarse_kwargs or {}).items()))
         if coarse and int(exact_steps) < 1:
             raise ShapesValueError("coarse_kwargs needs exact_steps >= 1 (the exact steps make the mode the model's own)")
+        screen_gap = opts.screen_gap
+        if screen_gap is not None:
+            try:
+                screen_gap = float(screen_gap)
+            except (TypeError, ValueError):
+                screen_gap = float("nan")
+            if not screen_gap >= 0.0:
+                raise ShapesValueError(f"screen_gap must be a number >= 0 (log-density units) or None, got {opts.screen_gap!r}")
+        screen = None
+        if screen_gap is not None and any(k in ELLIPTICITY_SITES for k in spec.names):
+            own = dict(getattr(model, "screen_kwargs", None) or {})
+            screen = () if any(k in model_kwargs for k in own) else tuple(sorted(own.items()))
         fast = FastSettings(key=key, iterations=int(iterations), tol=float(opts.tol), boundary=float(opts.boundary),
-                            exact_steps=int(exact_steps), coarse=coarse, at_mode=at_mode)
+                            exact_steps=int(exact_steps), coarse=coarse, at_mode=at_mode, screen=screen)
         passes = [fast]
         q = _quick_schedule(opts.quick, few, int(iterations), int(exact_steps))
         if q is not None:
@@ -260,6 +285,10 @@ def _fit_map(at_mode, model, images, noise_sigma, model_kwargs, opts: FitOptions
             rows = rows[np.asarray(got.fit.status) != FitStatus.CONVERGED]
             if not rows.size:
                 break
+        if screen is not None:
+            out, unresolved = _resolve_rivals(out, spec, fast, screen_gap, host_images, host_sig if per_gal else sig, per_gal,
+                                              model, model_kwargs, min(int(batch_size), _REFIT_CHUNK))
+            rows = np.union1d(rows, unresolved)
         out, extra = out.fit, out.at_mode
         fast_rows = np.ones(n, bool)
         redo = rows
@@ -269,6 +298,10 @@ def _fit_map(at_mode, model, images, noise_sigma, model_kwargs, opts: FitOptions
             again = _run_chunks(_runner(model, model_kwargs, robust, per_gal), host_images[redo], sub, per_gal, bs, exact=True)
             out = _set_rows(out, redo, again)
             fast_rows[redo] = False
+            if screen is not None:  # the robust path's modes get the same screen
+                out, extra, fast_rows = _screen_fallback(out, extra, again, redo, fast_rows, spec, fast, screen_gap, host_images,
+                                                         host_sig if per_gal else sig, per_gal, model, model_kwargs,
+                                                         min(int(batch_size), _REFIT_CHUNK))
     else:
         if at_mode is not None:
             raise ShapesValueError("at_mode needs method='fast'")
@@ -277,6 +310,86 @@ def _fit_map(at_mode, model, images, noise_sigma, model_kwargs, opts: FitOptions
     out = jax.tree_util.tree_map(jax.device_put, out)
     noise_out = sig if per_gal else jnp.broadcast_to(sig, (n,) + sig.shape)
     return FitRun(MapFit(**out._asdict(), noise_sigma=noise_out, spec=spec), extra, fast_rows)
+
+
+def _rival_settings(fast: FastSettings) -> FastSettings:
+    """The pass of a fit from a given start: the full fast pass with twice its iterations (from a
+    far start a fit needs more steps than from the moments), judged."""
+    return fast._replace(given_start=True, judge_last=True, iterations=2 * fast.iterations)
+
+
+def _screen_fallback(out, extra, again, redo, fast_rows, spec, fast: FastSettings, screen_gap, images, sig, per_gal, model,
+                     model_kwargs, batch_size):
+    """The global-mode screen of the robust fallback's converged modes: a fast pass started at
+    each (it stays at that mode and screens it), then :func:`_resolve_rivals`. Rows whose pass
+    converged (or came out ``MULTIMODAL``) take its result: the same mode or a higher one, now
+    the fast path's, with its ``at_mode`` output in ``extra``.
+
+    Returns:
+        ``(out, extra, fast_rows)`` updated."""
+    rows = redo[np.asarray(again.status) == FitStatus.CONVERGED]
+    if not rows.size:
+        return out, extra, fast_rows
+    sub = sig[rows] if per_gal else sig
+    got = _run_chunks(_runner(model, model_kwargs, _rival_settings(fast), per_gal), images[rows], sub, per_gal, batch_size,
+                      exact=True, rows=(np.asarray(out.flat)[rows],))
+    got, unresolved = _resolve_rivals(got, spec, fast, screen_gap, images[rows], sub, per_gal, model, model_kwargs, batch_size)
+    status = np.asarray(got.fit.status)
+    keep = (status == FitStatus.CONVERGED) | (status == FitStatus.MULTIMODAL)
+    take = jax.tree_util.tree_map(lambda a: np.asarray(a)[keep], got)
+    out = _set_rows(out, rows[keep], take.fit)
+    if extra is not None:
+        extra = _set_rows(extra, rows[keep], take.at_mode)
+    fast_rows = fast_rows.copy()
+    fast_rows[rows[keep]] = True
+    return out, extra, fast_rows
+
+
+def _resolve_rivals(out: FastFit, spec, fast: FastSettings, screen_gap: float, images: np.ndarray, sig, per_gal: bool,
+                    model: Callable, model_kwargs: dict, batch_size: int) -> tuple[FastFit, np.ndarray]:
+    """The second fits of the global-mode screen, and the pick between the two modes.
+
+    Every converged row whose screen gap is below ``screen_gap`` is fitted again from its rival
+    start (the full fast pass with twice its iterations, judged); a second fit that ends
+    unconverged goes on once more from its end point. The second mode replaces the first where it converged
+    with a higher log density; where both converged at distinct modes of equal density (to
+    ``1e-9`` relative), or the second fit did not converge, the row is flagged ``MULTIMODAL``.
+
+    Returns:
+        ``(out, unresolved)``: the updated result and the rows whose second fit did not converge
+        (the robust fallback refits them).
+    """
+    status = np.asarray(out.fit.status)
+    cand = np.flatnonzero((status == FitStatus.CONVERGED) & (np.asarray(out.rival_gap) < screen_gap))
+    if not cand.size:
+        return out, cand
+    sub = sig[cand] if per_gal else sig
+    second = _rival_settings(fast)
+    got = _run_chunks(_runner(model, model_kwargs, second, per_gal), images[cand], sub, per_gal, batch_size, exact=True,
+                      rows=(np.asarray(out.rival_start)[cand],))
+    lp1 = np.asarray(out.fit.log_density)[cand]
+    tie_tol = 1e-9 * np.maximum(1.0, np.abs(lp1))
+    # a second fit not yet converged goes on once from its end point
+    more = np.flatnonzero(np.asarray(got.fit.status) != FitStatus.CONVERGED)
+    if more.size:
+        sub2 = sig[cand[more]] if per_gal else sig
+        on = _run_chunks(_runner(model, model_kwargs, second, per_gal), images[cand[more]], sub2, per_gal, batch_size, exact=True,
+                         rows=(np.asarray(got.fit.flat)[more],))
+        got = _set_rows(got, more, on)
+    lp2 = np.asarray(got.fit.log_density)
+    conv2 = np.asarray(got.fit.status) == FitStatus.CONVERGED
+    e_name = next(k for k in spec.names if k in ELLIPTICITY_SITES)
+    e1 = np.asarray(out.fit.params[e_name])[cand].reshape(cand.size, -1)
+    e2 = np.asarray(got.fit.params[e_name]).reshape(cand.size, -1)
+    distinct = np.linalg.norm(e1 - e2, axis=1) > 1e-6
+    higher = conv2 & (lp2 > lp1 + tie_tol)
+    tie = conv2 & distinct & (np.abs(lp2 - lp1) <= tie_tol)
+    out = _set_rows(out, cand[higher], jax.tree_util.tree_map(lambda a: np.asarray(a)[higher], got))
+    flag = cand[tie | ~conv2]
+    status = np.array(out.fit.status)
+    status[flag] = FitStatus.MULTIMODAL
+    out = out._replace(fit=out.fit._replace(status=status))
+    return out, cand[~conv2]
 
 
 def _auto_coarse(spec: str, model: Callable, model_kwargs: dict, method: str, exact_steps: Any) -> dict | None:

@@ -161,16 +161,17 @@ class Runner(NamedTuple):
     program: Callable
     traced: dict
 
-    def __call__(self, images, sig):
-        return self.program(images, sig, self.traced)
+    def __call__(self, images, sig, *rows):
+        return self.program(images, sig, self.traced, *rows)
 
 
 #: Runner calls already traced and compiled: (runner key, chunk length, argument shapes).
 _WARM: set = set()
 
 
-def _run_chunks(run: Runner, images, sig, per_gal: bool, batch_size: int, exact: bool = False):
-    """Apply a compiled runner chunk by chunk (see :func:`map_chunks`); a shared ``sig`` is closed over.
+def _run_chunks(run: Runner, images, sig, per_gal: bool, batch_size: int, exact: bool = False, rows: tuple = ()):
+    """Apply a compiled runner chunk by chunk (see :func:`map_chunks`); a shared ``sig`` is closed
+    over; ``rows``: further per-galaxy arrays (e.g. given starts), chunked with the images.
 
     The first call of a runner for a chunk shape runs its first chunk alone (it traces the
     model); later calls start every chunk on the threads at once, so a catalogue of a few
@@ -179,12 +180,12 @@ def _run_chunks(run: Runner, images, sig, per_gal: bool, batch_size: int, exact:
     bs = _chunk_length(n, batch_size, exact)
     dists = jax.tree_util.tree_map(lambda a: (jnp.shape(a), str(jnp.result_type(a))), run.traced)
     warm = (run.key, bs, images.shape[1:], str(images.dtype), jnp.shape(sig), per_gal, str(jax.tree_util.tree_structure(run.traced)),
-            tuple(jax.tree_util.tree_leaves(dists)))
+            tuple(jax.tree_util.tree_leaves(dists)), tuple(np.shape(a)[1:] for a in rows))
     first_alone = warm not in _WARM
     if per_gal:
-        out = map_chunks(run, (images, sig), batch_size, exact=exact, first_alone=first_alone)
+        out = map_chunks(run, (images, sig, *rows), batch_size, exact=exact, first_alone=first_alone)
     else:
-        out = map_chunks(lambda img: run(img, sig), (images,), batch_size, exact=exact, first_alone=first_alone)
+        out = map_chunks(lambda img, *r: run(img, sig, *r), (images, *rows), batch_size, exact=exact, first_alone=first_alone)
     if n:
         _WARM.add(warm)
     return out

@@ -16,7 +16,8 @@ from numpyro.distributions import biject_to
 from .._autodiff import pruned, value_grad_hessian
 from .._xla import jit
 from .problem import _candidates, _flat_inverse, _latent_sites, gaussian_observation
-from .results import FitStatus, GalaxyFit
+from .results import ELLIPTICITY_SITES, FitStatus, GalaxyFit
+from .screen import rival_basin, screen_grid
 from .status import _status
 
 
@@ -31,13 +32,22 @@ class FastSettings(NamedTuple):
     coarse: tuple = ()  # (name, value) model arguments of the Gauss-Newton steps
     at_mode: Callable | None = None  # evaluated at the mode on the diagnosis's derivatives
     judge_last: bool = True  # judge the last proposed step (False: the quick first pass)
+    screen: tuple | None = None  # the global-mode screen at the mode (fit/screen.py): None off, else its (name, value) model arguments
+    given_start: bool = False  # start from a given point (the screen's rival), not the moments and the round galaxy
+
+
+#: ``best_start`` of a fit started from the screen's rival grid point (0, 1: moments, round).
+RIVAL_START = 2
 
 
 class FastFit(NamedTuple):
-    """:func:`_fit_one_fast`'s result: the fit, and ``at_mode``'s output (``None`` without it)."""
+    """:func:`_fit_one_fast`'s result: the fit, ``at_mode``'s output (``None`` without it) and,
+    with the screen, the rival basin's gap and a start there (``None`` without it)."""
 
     fit: GalaxyFit
     at_mode: Any = None
+    rival_gap: jax.Array | None = None  # f at the best rival grid point minus f at the mode (inf: none)
+    rival_start: jax.Array | None = None  # (k,) that point with the mode's other parameters, in the model's parameters (flat)
 
 
 class _LMState(NamedTuple):
@@ -74,7 +84,7 @@ def _no_worse(f_new, f_ref):
     return f_new <= f_ref + _F_SLACK * jnp.maximum(1.0, jnp.abs(f_ref))
 
 
-def _fit_one_fast(image, noise_sigma, *, model, kwargs, opts: FastSettings) -> FastFit:
+def _fit_one_fast(image, noise_sigma, x_start=None, *, model, kwargs, opts: FastSettings) -> FastFit:
     r"""One galaxy: Levenberg–Marquardt (Gauss–Newton), then exact Newton steps.
 
     Objective $f(x) = \tfrac12\sum_p w_p\,[d_p - \mu_p(T(x))]^2 - \log p(T(x))$ with
@@ -112,6 +122,14 @@ def _fit_one_fast(image, noise_sigma, *, model, kwargs, opts: FastSettings) -> F
     diagnosis's own derivatives of the mean at the returned mode (model parameters,
     $\partial\mu_p/\partial\theta_j$ and $\partial^2\mu_p/\partial\theta_j\partial\theta_k$, no
     extra pass through the renderer) and its output is returned in :attr:`FastFit.at_mode`.
+
+    ``opts.screen`` (not ``None``): the global-mode screen (:mod:`~numpyro_shapes.fit.screen`)
+    at the returned mode, the objective on a grid of ellipticities with the other parameters at
+    the mode, under the model with the ``opts.screen`` arguments (a cheaper renderer; the mode's
+    $f$ it is compared with is evaluated the same way); its
+    gap and rival start come back in the :class:`FastFit`. ``opts.given_start`` (with
+    ``x_start``, ``(k,)`` in the model's parameters, flattened): the one start is ``x_start``
+    (``best_start`` is :data:`RIVAL_START`).
     """
     key, coarse, exact_steps, iterations = opts.key, opts.coarse, opts.exact_steps, opts.iterations
     sites = _latent_sites(model, kwargs, image, noise_sigma, key)
@@ -120,6 +138,9 @@ def _fit_one_fast(image, noise_sigma, *, model, kwargs, opts: FastSettings) -> F
     model_kw = dict(image=image, noise_sigma=noise_sigma, **kwargs)
     cands = _candidates(sites, image, (), 0, float(kwargs.get("pixel_scale", 1.0)))
     x_cands = _flat_inverse(transforms, names, {k: jnp.stack([c[k] for c in cands]) for k in names})
+    if opts.given_start:  # x_start: (k,) in the model's parameters, flattened
+        _, unravel_given = ravel_pytree({k: cands[0][k] for k in names})
+        x_cands = _flat_inverse(transforms, names, {k: v[None] for k, v in unravel_given(jnp.asarray(x_start, x_cands.dtype)).items()})
     _, unravel_x = ravel_pytree({k: transforms[k].inv(cands[0][k]) for k in names})
     _, unravel_t = ravel_pytree({k: cands[0][k] for k in names})
     d = image.ravel()
@@ -259,10 +280,30 @@ def _fit_one_fast(image, noise_sigma, *, model, kwargs, opts: FastSettings) -> F
     status = diag.status
     if not opts.judge_last:
         status = jnp.where((status == FitStatus.CONVERGED) & ~improves(at.f), jnp.int32(FitStatus.MAX_ITERATIONS), status)
+    start = jnp.int32(RIVAL_START) if opts.given_start else best.astype(jnp.int32)
     fit = GalaxyFit(theta, theta_flat, log_norm - at.f_raw, diag.grad_norm, diag.decrement, at.curv, jnp.int32(iterations),
-                    best.astype(jnp.int32), status)
+                    start, status)
     extra = None if opts.at_mode is None else opts.at_mode(theta_flat, at.jac, at.hess_mu, weight, lp_t)
-    return FastFit(fit, extra)
+    e_names = [k for k in names if k in ELLIPTICITY_SITES]
+    if opts.screen is None or not e_names:
+        return FastFit(fit, extra)
+    # The screen: f on the ellipticity grid, every other parameter at the mode.
+    e_name = e_names[0]
+    offset = sum(int(math.prod(jnp.shape(cands[0][k]))) for k in names[: names.index(e_name)])
+    dim = int(math.prod(jnp.shape(cands[0][e_name]))) or 1
+    grid = screen_grid(dim)
+    screen_kw = {**model_kw, **dict(opts.screen)}
+    mean_screen = lambda tf: mean(unravel_t(tf), screen_kw)  # noqa: E731
+
+    def f_screen(tf):
+        return 0.5 * jnp.sum(weight * (d - mean_screen(tf)) ** 2) - lp_t(tf)
+
+    points = jnp.asarray(grid.points, theta_flat.dtype)
+    t_grid = jnp.tile(theta_flat, (points.shape[0], 1)).at[:, offset : offset + dim].set(points)
+    f_grid = jax.vmap(f_screen)(t_grid)
+    e_hat = theta_flat[offset : offset + dim]
+    rival = rival_basin(f_grid, f_screen(theta_flat), e_hat, grid)
+    return FastFit(fit, extra, rival.gap, theta_flat.at[offset : offset + dim].set(rival.point))
 
 
 def _fast_path_refusal(model, kwargs, image, noise_sigma, key) -> str | None:

@@ -31,6 +31,9 @@ class FitStatus(enum.IntEnum):
     ON_BOUNDARY = 3
     #: Stationary point whose Hessian is not negative definite (saddle or flat direction).
     NOT_A_MAXIMUM = 4
+    #: ``method="fast"``: the global-mode screen found a second mode that the fit could not
+    #: rank below this one (an equal log density, or a second fit from it that did not converge).
+    MULTIMODAL = 5
 
 
 @jax.tree_util.register_static

@@ -92,7 +92,7 @@ _MAX_RUNNERS = 32
 
 
 def _runner(model: Callable, kwargs: dict, settings: RobustSettings | FastSettings, per_gal: bool) -> Runner:
-    """A jitted, vmapped fit of a chunk, ``run(images, sig)``, compiled once per model, static
+    """A jitted, vmapped fit of a chunk, ``run(images, sig[, x_start])``, compiled once per model, static
     arguments and settings (cached on their values); Distribution arguments are traced. The
     settings' type picks the path: :class:`RobustSettings` or :class:`FastSettings`."""
     traced, static = _split_distributions(kwargs)
@@ -106,9 +106,9 @@ def _runner(model: Callable, kwargs: dict, settings: RobustSettings | FastSettin
 
         else:
 
-            def run(images, sig, dists):
+            def run(images, sig, dists, *starts):  # starts: ((n, k) x_start,) with settings.given_start
                 one = partial(_fit_one_fast, model=model, kwargs={**static, **dists}, opts=settings)
-                return jax.vmap(one, in_axes=(0, 0 if per_gal else None))(images, sig)
+                return jax.vmap(one, in_axes=(0, 0 if per_gal else None) + (0,) * len(starts))(images, sig, *starts)
 
         if len(_RUNNERS) >= _MAX_RUNNERS:
             old = next(iter(_RUNNERS))

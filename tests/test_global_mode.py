@@ -1,0 +1,151 @@
+"""The fast path's global-mode screen (``fit_map(method="fast", screen_gap=...)``, fit/screen.py):
+the grid, the rival-basin rule, the issue's reproducer, and the MULTIMODAL flag."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import numpyro
+import numpyro.distributions as dist
+import pytest
+
+from numpyro_shapes import FitStatus, UniformDisk, fit_map, galaxy_model, sims
+from numpyro_shapes.errors import ShapesValueError
+from numpyro_shapes.fit import SCREEN_RADIUS, rival_basin, screen_grid
+
+pytestmark = pytest.mark.xdist_group("fast_fits")
+
+
+@pytest.mark.parametrize("dim", [1, 2])
+def test_screen_grid_neighbours_are_symmetric_and_local(dim):
+    g = screen_grid(dim)
+    m = g.points.shape[0]
+    assert m == (7 if dim == 1 else 25)
+    for i in range(m):
+        for j in g.neighbours[i]:
+            if j < m:
+                assert i in g.neighbours[j]  # a symmetric relation
+                assert 0 < np.linalg.norm(g.points[i] - g.points[j]) < 0.7
+
+
+def test_rival_basin_finds_the_far_local_minimum_and_only_it():
+    g = screen_grid(2)
+    pts = g.points
+    mode, rival = pts[1], pts[1 + 8 + 4]  # (0.35, 0) on the first circle, (-0.65, 0) on the second
+    # two wells: the mode's (deeper) and a rival's 0.5 above it
+    f = np.minimum(10 * np.sum((pts - mode) ** 2, -1), 0.5 + 10 * np.sum((pts - rival) ** 2, -1))
+    res = rival_basin(jnp.asarray(f), 0.0, jnp.asarray(mode), g)
+    np.testing.assert_allclose(res.point, rival, atol=1e-12)
+    np.testing.assert_allclose(res.gap, 0.5)
+    # one well: no rival basin (the only local minimum is the mode's own)
+    res1 = rival_basin(jnp.asarray(10 * np.sum((pts - mode) ** 2, -1)), 0.0, jnp.asarray(mode), g)
+    assert np.isinf(res1.gap)
+    np.testing.assert_allclose(res1.point, mode)
+    # the grid's local minimum at the mode, seen from a mode estimate within SCREEN_RADIUS of it,
+    # is that mode's own basin: the rival is still the far one
+    near = mode + np.array([0.0, 0.9 * SCREEN_RADIUS])
+    np.testing.assert_allclose(rival_basin(jnp.asarray(f), 0.0, jnp.asarray(near), g).point, rival, atol=1e-12)
+
+
+@pytest.fixture(scope="module")
+def reproducer():
+    """Stamp 8174 of issue 33: e = (0.3, 0), S/N 10, where the fast fit without the screen stops
+    at a secondary maximum (e ≈ (-0.78, -0.19)) that the robust path ranks below
+    e ≈ (0.77, 0.11)."""
+    key = jax.random.split(jax.random.PRNGKey(202), 3)[1]
+    st = sims.noisy_stamps(key, jnp.tile(jnp.array([0.3, 0.0]), (10000, 1)), snr=10)
+    return np.asarray(st.image[8174]), float(sims.noise_sigma_for_snr(10))
+
+
+def test_issue_33_reproducer_returns_the_global_mode(reproducer):
+    image, sigma = reproducer
+    without = fit_map(galaxy_model, image, noise_sigma=sigma, peak=1.0, method="fast", screen_gap=None)
+    fit = fit_map(galaxy_model, image, noise_sigma=sigma, peak=1.0, method="fast")
+    robust = fit_map(galaxy_model, image, noise_sigma=sigma, peak=1.0)
+    # without the screen: the secondary maximum, reported CONVERGED (the bug the screen fixes)
+    assert int(without.status[0]) == FitStatus.CONVERGED
+    assert float(without.params["e"][0, 0]) < 0
+    # with it: the global mode, the robust path's, from the rival start
+    assert int(fit.status[0]) == FitStatus.CONVERGED
+    np.testing.assert_allclose(fit.params["e"][0], robust.params["e"][0], atol=1e-7)
+    assert float(fit.log_density[0]) > float(without.log_density[0]) + 1.0
+    assert int(fit.best_start[0]) == 2  # fast.RIVAL_START
+
+
+A = jnp.asarray(np.outer(np.hanning(8), np.hanning(8)))
+B = jnp.asarray(np.outer(np.hanning(8), np.linspace(-1, 1, 8)))
+
+
+def mirror_model(image=None, noise_sigma=1.0):
+    """Two exactly equal modes, mirror images in e1 = 0.1: the mean depends on e1 only through
+    (e1 - 0.1)² (off e1 = 0, so the starts are not on the mirror line)."""
+    e = numpyro.sample("e", UniformDisk())
+    mean = 40.0 * ((e[0] - 0.1) ** 2 * A + e[1] * B)
+    numpyro.sample("image", dist.Normal(mean, noise_sigma).to_event(2), obs=image)
+
+
+def test_two_modes_of_equal_density_are_flagged_multimodal():
+    # noise of S/N ~ 10 in e1² (the screen resolves basins as broad as its grid, ~0.1-0.3 in e)
+    truth = 40.0 * (0.5**2 * A + 0.1 * B)
+    image = np.asarray(truth) + 10.0 * np.random.default_rng(3).standard_normal(truth.shape)
+    fit = fit_map(mirror_model, image, noise_sigma=10.0, method="fast", iterations=30, quick=None)
+    assert int(fit.status[0]) == FitStatus.MULTIMODAL
+    assert abs(float(fit.params["e"][0, 0]) - 0.1) > 0.2  # a mode off the mirror line, so there are two
+    # no screen, no flag: one of the two modes, reported CONVERGED, at the same density
+    plain = fit_map(mirror_model, image, noise_sigma=10.0, method="fast", iterations=30, quick=None, screen_gap=None)
+    assert int(plain.status[0]) == FitStatus.CONVERGED
+    np.testing.assert_allclose(plain.log_density, fit.log_density, rtol=1e-12)
+
+
+@pytest.mark.parametrize("bad", [-1.0, float("nan"), "big"])
+def test_screen_gap_must_be_a_non_negative_number(bad):
+    with pytest.raises(ShapesValueError, match="screen_gap"):
+        fit_map(galaxy_model, np.zeros((10, 10)), noise_sigma=1.0, peak=1.0, method="fast", screen_gap=bad)
+
+
+def test_the_robust_fallback_modes_are_screened_too():
+    """A stamp (prior-drawn e, S/N 10, MLE) the fast passes leave unconverged and the robust
+    path fits to a secondary maximum: the fallback's mode is screened like the fast path's, and
+    the global one (higher by ~0.08 in log density, e ≈ (-0.59, 0.18)) is returned."""
+    key_e, key_n = jax.random.split(jax.random.PRNGKey(202))
+    st = sims.noisy_stamps(key_n, sims.population(key_e, 5000, 0.3), snr=10)
+    image, sigma = np.asarray(st.image[1825]), float(st.noise_sigma)
+    robust = fit_map(galaxy_model, image, noise_sigma=sigma, peak=1.0)
+    plain = fit_map(galaxy_model, image, noise_sigma=sigma, peak=1.0, method="fast", fallback=False)
+    fit = fit_map(galaxy_model, image, noise_sigma=sigma, peak=1.0, method="fast")
+    assert int(plain.status[0]) != FitStatus.CONVERGED  # so the fallback runs
+    assert int(robust.status[0]) == FitStatus.CONVERGED
+    assert int(fit.status[0]) == FitStatus.CONVERGED
+    assert float(fit.log_density[0]) > float(robust.log_density[0]) + 0.05
+    assert np.linalg.norm(np.asarray(fit.params["e"][0]) - np.asarray(robust.params["e"][0])) > 0.3
+
+
+def test_fit_and_correct_with_the_screen_is_fit_map_then_correct():
+    """Rows the screen refits from a rival start, and fallback rows it screens, come back as the
+    fast path's rows: their fused first-order terms are those ``correct`` computes at the mode."""
+    from numpyro_shapes import correct, fit_and_correct
+
+    key_e, key_n = jax.random.split(jax.random.PRNGKey(202))
+    st = sims.noisy_stamps(key_n, sims.population(key_e, 5000, 0.3), snr=10)
+    rows = np.array([1825, 4237, 0, 1, 2])  # a screened fallback row, a rival refit (MLE), and ordinary ones
+    kw = dict(noise_sigma=float(st.noise_sigma), peak=1.0, method="fast")
+    fit1, cor1 = fit_and_correct(galaxy_model, np.asarray(st.image[rows]), **kw)
+    fit0 = fit_map(galaxy_model, np.asarray(st.image[rows]), **kw)
+    cor0 = correct(fit0)
+    assert int(fit0.best_start[1]) == 2  # the rival refit did happen
+    np.testing.assert_allclose(fit1.flat, fit0.flat, rtol=0, atol=1e-13)
+    ok = np.asarray(cor0.valid)
+    assert ok.sum() >= 4
+    np.testing.assert_allclose(np.asarray(cor1.estimate)[ok], np.asarray(cor0.estimate)[ok], rtol=1e-9, atol=1e-12)
+
+
+def test_global_mode_example_runs_at_tiny_size(capsys):
+    import importlib.util
+    import pathlib
+
+    path = pathlib.Path(__file__).resolve().parents[1] / "examples" / "global_mode.py"
+    spec = importlib.util.spec_from_file_location("global_mode_example", path)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    out = mod.main(extra_rows=(8174, 0, 1))
+    assert list(out["changed"]) == [8174]
+    assert "stamp 8174" in capsys.readouterr().out
