@@ -56,6 +56,7 @@ nav:
   - Beyond the paper: beyond_paper.md
   - Realistic galaxies: realistic.md
   - Running on a survey: survey.md
+  - Bring your own model: byo_model.md
   - Performance log: performance.md
   - Architecture: architecture.md
   - API reference:
@@ -64,6 +65,7 @@ nav:
       - api/profiles.md
       - api/distributions.md
       - api/models.md
+      - api/inputs.md
       - api/fit.md
       - api/bias.md
       - api/sims.md

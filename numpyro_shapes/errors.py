@@ -22,6 +22,7 @@ __all__ = [
     "require_x64",
     "check_finite",
     "check_positive",
+    "check_noise_sigma",
     "check_ellipticity",
     "check_image",
 ]
@@ -97,6 +98,23 @@ def check_positive(name: str, x: Any, *, allow_none: bool = False) -> None:
     if not np.all(np.isfinite(a)) or not np.all(a > 0):
         bad = a[~(np.isfinite(a) & (a > 0))]
         raise ShapesValueError(f"{name} must be finite and > 0, got {bad.ravel()[:5].tolist()}")
+
+
+def check_noise_sigma(name: str, x: Any) -> None:
+    r"""Raise unless every value of a concrete pixel-noise ``x`` is > 0 and not NaN.
+
+    ``inf`` is allowed: a pixel with $\sigma_p = \infty$ has weight $w_p = 1/\sigma_p^2 = 0$
+    and does not count (the survey convention for a bad pixel, ``docs/survey.md``)."""
+    if x is None:
+        raise ShapesValueError(f"{name} must be given (> 0; inf marks a pixel of zero weight), got None")
+    if not is_concrete(x):
+        return
+    a = np.asarray(x, dtype=float)
+    bad = np.isnan(a) | ~(a > 0)
+    if np.any(bad):
+        raise ShapesValueError(
+            f"{name} must be > 0 (inf marks a pixel of zero weight), got {a[bad].ravel()[:5].tolist()}"
+        )
 
 
 def check_ellipticity(name: str, e: Any, *, max_abs: float = 1.0) -> None:

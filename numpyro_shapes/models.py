@@ -42,13 +42,14 @@ from .errors import (
     check_ellipticity,
     check_finite,
     check_image,
+    check_noise_sigma,
     check_positive,
     is_concrete,
 )
 from .profiles import Mixture, check_sersic_n, mixture_flux_from_peak, mixture_image, mixture_quad_orders, profile_mixture
 from .render import DEFAULT_QUAD_ORDER, flux_from_peak, gaussian_image, quad_order_for
 
-__all__ = ["galaxy_model", "render_mean", "FREE_CHOICES"]
+__all__ = ["galaxy_model", "pixel_noise", "render_mean", "FREE_CHOICES"]
 
 #: Allowed values of ``galaxy_model(free=...)``.
 FREE_CHOICES = ("e", "e1", "e2")
@@ -100,9 +101,49 @@ def render_mean(
         return gaussian_image(
             e_, s_, f_, shape=(ny, nx), center=c0 + c_, psf_sigma=psf_sigma,
             pixel_scale=pixel_scale, quad_order=quad_order, compute_dtype=render_dtype,
+            positive_flux=False,  # a latent flux site may be sampled < 0; a fixed flux is checked by the model
         )
 
     return jnp.vectorize(one, signature="(2),(),(),(2)->(ny,nx)")(e, size, flux, centroid)
+
+
+def pixel_noise(mean: jax.Array, noise_sigma: jax.Array, mask: jax.Array | None = None) -> Distribution:
+    r"""Independent Gaussian pixel noise over the last two axes, with zero-weight pixels.
+
+    $\hat I_p \sim \mathcal N(\mu_p, \sigma_p^2)$ for every pixel with $\sigma_p < \infty$
+    (and ``mask`` true); a pixel with $\sigma_p = \infty$ (weight $w_p = 1/\sigma_p^2 = 0$) or
+    ``mask`` false does not count: it is masked out of the log density,
+
+    $$ \log p(\hat I\mid\mu) = -\sum_{p:\,w_p>0}\Big[\tfrac12 w_p(\hat I_p-\mu_p)^2
+       + \log\big(\sqrt{2\pi}\,\sigma_p\big)\Big]. $$
+
+    This is the observation of :func:`galaxy_model`; a model of one's own that writes
+    ``numpyro.sample("image", pixel_noise(mean, noise_sigma), obs=image)`` takes masks and
+    weight maps from :func:`~numpyro_shapes.fit.fit_map` (``mask=``, ``weight=``) the same way,
+    and its fit, noise-bias correction and posterior use only the pixels that count.
+
+    Args:
+        mean: ``(..., ny, nx)`` model image.
+        noise_sigma: per-pixel standard deviation broadcasting to ``mean`` (> 0; ``inf``: zero
+            weight).
+        mask: optional boolean map broadcasting to ``mean``, ``True`` where a pixel counts.
+
+    Returns:
+        ``Normal(mean, σ').mask(w > 0).to_event(2)`` with $\sigma' = \sigma$ where finite, else 1
+        (a placeholder the mask removes: the log density stays finite and differentiable);
+        ``Normal(mean, σ).to_event(2)`` when ``σ`` is concrete, finite everywhere and there is no
+        ``mask``.
+    """
+    if mask is None and is_concrete(noise_sigma) and bool(np.all(np.isfinite(np.asarray(noise_sigma, dtype=float)))):
+        sigma = jnp.asarray(noise_sigma, dtype=jnp.result_type(mean, float))
+        return dist.Normal(mean, sigma).to_event(2)  # every pixel counts: no mask in the trace
+    sigma = jnp.asarray(noise_sigma, dtype=jnp.result_type(mean, float))
+    counts = jnp.isfinite(sigma)
+    if mask is not None:
+        counts = counts & jnp.asarray(mask, dtype=bool)
+    base = dist.Normal(mean, jnp.where(jnp.isfinite(sigma), sigma, 1.0))
+    shape = jnp.broadcast_shapes(jnp.shape(counts), base.batch_shape)
+    return base.expand(shape).mask(jnp.broadcast_to(counts, shape)).to_event(2)
 
 
 def _site_or_value(name: str, value: Any) -> jax.Array:
@@ -138,13 +179,16 @@ def galaxy_model(
     Works with ``numpyro.handlers`` (seed, trace, condition, substitute), ``Predictive``,
     ``MCMC`` and inside a ``numpyro.plate`` over galaxies (then ``image`` is ``(n, ny, nx)``).
 
-    The observation site is ``image ~ Normal(I^M(β), σ).mask(mask).to_event(2)``: the bias
-    engine reads its mean and ``σ`` from a trace.
+    The observation site is ``image ~ pixel_noise(I^M(β), σ, mask)``, i.e.
+    ``Normal(I^M(β), σ).mask(mask & (σ < inf)).to_event(2)``: the bias engine reads its mean,
+    ``σ`` and mask from a trace.
 
     Args:
         image: observed stamp ``image[y, x]`` (or a batch inside a plate), or ``None``.
         noise_sigma: pixel noise standard deviation ``σ_n`` (> 0): a scalar, a ``(ny, nx)``
-            map, or anything broadcasting against the image batch.
+            map, or anything broadcasting to the image (batch) without enlarging it. ``inf``
+            marks a pixel of zero weight ($w_p = 1/\sigma_p^2 = 0$), left out of the likelihood
+            (:func:`pixel_noise`).
         shape: ``(ny, nx)`` when simulating (default: from ``image``, else from a
             ``noise_sigma`` map, else ``(10, 10)``).
         prior: prior on the free ellipticity. ``None`` is flat (so the mode is the MLE):
@@ -165,7 +209,10 @@ def galaxy_model(
             a Distribution with event shape ``(2,)`` (site ``centroid``).
         psf_sigma: Gaussian PSF width, or ``None``.
         pixel_scale: pixel size (in the units of ``size`` and ``centroid``).
-        mask: boolean ``(ny, nx)`` map, ``True`` where a pixel is used (default all).
+        mask: boolean map broadcasting to the image (batch), ``True`` where a pixel is used
+            (default all). Per-galaxy masks of a batch are best given to
+            :func:`~numpyro_shapes.fit.fit_map` (``mask=``), which folds them into
+            ``noise_sigma`` (``inf`` where masked).
         quad_order: Gauss–Legendre nodes per pixel (static). Default: enough for every
             $|e| \le 0.95$ at the fixed ``size`` (see
             :func:`~numpyro_shapes.render.quad_order_for`), or
@@ -241,10 +288,7 @@ def galaxy_model(
     )
 
     # --- observation -------------------------------------------------------------------
-    noise = dist.Normal(mean, jnp.asarray(noise_sigma, dtype=mean.dtype))
-    if mask is not None:
-        noise = noise.mask(jnp.asarray(mask, dtype=bool))
-    numpyro.sample("image", noise.to_event(2), obs=image)
+    numpyro.sample("image", pixel_noise(mean, noise_sigma, mask), obs=image)
 
 
 #: The cheaper model ``fit_map(method="fast")`` uses in its Gauss–Newton steps by default
@@ -277,25 +321,23 @@ def _stamp_shape(image, noise_sigma, shape) -> tuple[int, int]:
 
 def _validate(image, noise_sigma, shape, mask, e_fixed, size, flux, peak, psf_sigma, pixel_scale):
     stamp = tuple(shape)
-    check_positive("noise_sigma", noise_sigma)
-    try:
-        jnp.broadcast_shapes(jnp.shape(noise_sigma), stamp)
-    except ValueError:
-        raise ShapesShapeError(
-            f"noise_sigma of shape {jnp.shape(noise_sigma)} does not broadcast to the stamp {stamp}"
-        ) from None
-    if mask is not None:
+    check_noise_sigma("noise_sigma", noise_sigma)
+    # With an image, noise_sigma and mask must broadcast *to* it without enlarging it: a stack
+    # of (n, ny, nx) masks beside one stamp would otherwise sum the stamp's log density n times.
+    target = stamp if image is None else tuple(jnp.shape(image))
+    for name, arr in (("noise_sigma", noise_sigma), ("mask", mask)):
+        if arr is None:
+            continue
         try:
-            jnp.broadcast_shapes(jnp.shape(mask), stamp)
+            ok = jnp.broadcast_shapes(jnp.shape(arr), target) == target or image is None
         except ValueError:
-            raise ShapesShapeError(f"mask of shape {jnp.shape(mask)} does not broadcast to the stamp {stamp}") from None
-    if image is not None and is_concrete(image, noise_sigma):
-        try:
-            jnp.broadcast_shapes(jnp.shape(noise_sigma), jnp.shape(image))
-        except ValueError:
+            ok = False
+        if not ok:
+            what = "the stamp" if image is None else "the image of shape"
             raise ShapesShapeError(
-                f"noise_sigma of shape {jnp.shape(noise_sigma)} does not broadcast to image {jnp.shape(image)}"
-            ) from None
+                f"{name} of shape {jnp.shape(arr)} does not broadcast to {what} {target}"
+                + ("" if image is None else " (one value per pixel of this image; per-galaxy maps go with a batch of images)")
+            )
     check_ellipticity("e_fixed", e_fixed)
     if not isinstance(size, Distribution):
         check_positive("size", size)

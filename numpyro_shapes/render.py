@@ -530,6 +530,7 @@ def gaussian_image(
     quad_order: int | None = None,
     custom_derivatives: bool = True,
     compute_dtype: str | None = None,
+    positive_flux: bool = True,
 ) -> jax.Array:
     r"""Pixel-integrated elliptical Gaussian image ``image[y, x]``.
 
@@ -542,7 +543,8 @@ def gaussian_image(
     Args:
         e: ellipticity (distortion) ``(2,)``, ``|e| < 1``.
         size: scale length $r$ (> 0), same units as ``pixel_scale``.
-        flux: total flux $S$ (any real; a model may fit negative flux).
+        flux: total flux $S$: > 0 when concrete (see ``positive_flux``); traced values are not
+            checked.
         shape: ``(ny, nx)``.
         center: centroid ``(x, y)`` in pixel-edge coordinates (units of ``pixel_scale``);
             default :func:`stamp_center`.
@@ -562,12 +564,15 @@ def gaussian_image(
             faster; ``docs/api/render.md``): an approximation for the far-from-the-mode steps of a fit
             (``fit_map(coarse_kwargs={"render_dtype": "float32"})``), not a model to fit.
             The result has the arguments' type either way.
+        positive_flux: refuse a concrete ``flux <= 0`` (default). The models pass ``False``:
+            the image is linear in the flux, and a latent flux site with a prior over the reals
+            may take, and be fitted at, a negative value (a faint object's measured flux).
 
     Returns:
         ``(ny, nx)`` array of pixel fluxes.
 
     Raises:
-        ShapesValueError: for |e| >= 1, size <= 0, psf_sigma <= 0, pixel_scale <= 0,
+        ShapesValueError: for |e| >= 1, size <= 0, flux <= 0 (``positive_flux``), psf_sigma <= 0, pixel_scale <= 0,
             non-finite values or a bad ``shape`` (only for concrete arguments; under ``jit``
             an invalid galaxy gives NaN pixels, which the fitter flags).
     """
@@ -577,7 +582,10 @@ def gaussian_image(
     if is_concrete(e, size, flux, center, psf_sigma):
         check_ellipticity("e", e)
         check_positive("size", size)
-        check_finite("flux", flux)  # any finite flux: the image is linear in it, and a latent flux site may be sampled < 0
+        if positive_flux:
+            check_positive("flux", flux)
+        else:
+            check_finite("flux", flux)
         check_positive("psf_sigma", psf_sigma, allow_none=True)
         if center is not None:
             check_finite("center", center)

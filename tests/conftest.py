@@ -98,8 +98,8 @@ def pytest_unconfigure(config):
 #: The smoke run (``-m smoke``: ``.ci/run`` runs it on Python 3.12 with the newest jax and
 #: ArviZ 1.x): node-id prefixes of default-run tests covering render (against GalSim, and the
 #: renderer's derivative rules in forward and reverse mode), fit (fast and robust, fallback,
-#: compilation), the correction, posterior laplace-is and NUTS, hierarchical and the catalogue
-#: in process. Each also runs in the default suite.
+#: compilation), the correction, posterior laplace-is and NUTS, hierarchical, the catalogue
+#: in process, and masks and weight maps. Each also runs in the default suite.
 SMOKE = (
     "tests/test_platform.py",
     "tests/test_render.py::test_matches_galsim_real_space",
@@ -117,6 +117,8 @@ SMOKE = (
     "tests/test_hierarchical.py::test_example_runs",
     "tests/test_catalogue.py::test_npz_one_row_per_object_with_named_status",
     "tests/test_catalogue.py::test_killed_run_resumes_without_redoing_chunks",
+    "tests/test_inputs.py::test_masked_array_and_weight_map_are_the_explicit_mask",
+    "tests/test_inputs.py::test_a_stamp_without_information_about_e_is_flagged",
 )
 
 

@@ -66,10 +66,11 @@ def files(tmp_path_factory, data):
     ], name="META")
     fits.HDUList([fits.PrimaryHDU(), fits.ImageHDU(data["images"], name="IMAGES"),
                   fits.ImageHDU(data["sigma"], name="NOISE"), meta]).writeto(d / "stamps.fits")
-    # per-pixel weight maps w = 1/sigma^2
-    fits.HDUList([fits.PrimaryHDU(data["images"]),
-                  fits.ImageHDU(np.broadcast_to(1.0 / data["sigma"][:, None, None] ** 2, data["images"].shape).copy(), name="WEIGHT")]
-                 ).writeto(d / "weights.fits")
+    # per-pixel weight maps w = 1/sigma^2, with zeros (bad pixels): under row 5's NaN pixel and on row 7's first column
+    weight = np.broadcast_to(1.0 / data["sigma"][:, None, None] ** 2, data["images"].shape).copy()
+    weight[5, 4, 4] = 0.0
+    weight[7, :, 0] = 0.0
+    fits.HDUList([fits.PrimaryHDU(data["images"]), fits.ImageHDU(weight, name="WEIGHT")]).writeto(d / "weights.fits")
     np.savez(d / "stamps.npz", images=data["images"], noise_sigma=data["sigma"], e1_true=data["e"][:, 0])
     return {"fits": d / "stamps.fits", "weights": d / "weights.fits", "npz": d / "stamps.npz", "ids": ids, "dir": d}
 
@@ -140,7 +141,7 @@ def test_npz_one_row_per_object_with_named_status(reference, data):
             assert np.isnan(t.column(col).to_numpy()[5])
         others = np.delete(np.arange(N), 5)
         assert np.all(status[others] == 0) and np.all(valid[others])
-        assert summary.status_counts[est] == {"CONVERGED": N - 1, "MAX_ITERATIONS": 0, "NON_FINITE": 1, "ON_BOUNDARY": 0, "NOT_A_MAXIMUM": 0, "MULTIMODAL": 0}
+        assert summary.status_counts[est] == {"CONVERGED": N - 1, "MAX_ITERATIONS": 0, "NON_FINITE": 1, "ON_BOUNDARY": 0, "NOT_A_MAXIMUM": 0, "MULTIMODAL": 0, "LOW_INFORMATION": 0}
         # corrected = raw - noise bias (- prior term for the MAP), row by row
         raw, cor, b = (t.column(f"{est}_e1{s}").to_numpy()[others] for s in ("", "_corr", "_bias"))
         prior = t.column("map_e1_bias_prior").to_numpy()[others] if est == "map" else 0.0
@@ -193,12 +194,22 @@ def test_per_pixel_weight_maps(tmp_path, files, reference):
     cat.run_catalogue(files["weights"], out, chunk_size=CHUNK, estimators="mle", progress=False)
     t, ref = cat.read_table(out), reference[1]
     assert t.num_rows == N and "map_e1" not in t.column_names
-    ok = np.delete(np.arange(N), 5)
+    ok = np.delete(np.arange(N), [5, 7])
     np.testing.assert_allclose(t.column("mle_e1").to_numpy()[ok], ref.column("mle_e1").to_numpy()[ok], rtol=0, atol=1e-10)
+    # zero weights: row 5's NaN pixel does not count (the row is fitted, not NON_FINITE), nor row 7's first column
+    status = t.column("mle_status").to_numpy()
+    assert status[5] == FitStatus.CONVERGED and status[7] == FitStatus.CONVERGED
+    with fits.open(files["weights"]) as h:
+        w = np.asarray(h["WEIGHT"].data, dtype=float)
+        img = np.asarray(h[0].data, dtype=float)
+    from numpyro_shapes import fit_map, galaxy_model
+
+    direct = fit_map(galaxy_model, img[[5, 7]], weight=w[[5, 7]], peak=1.0, method="fast")
+    np.testing.assert_allclose(t.column("mle_e1").to_numpy()[[5, 7]], np.asarray(direct.params["e"])[:, 0], rtol=0, atol=1e-8)
     # noise maps: snr is the fitted model's Miller S/N over the map (here the MLE's)
     np.testing.assert_array_equal(t.column("snr").to_numpy(), t.column("mle_snr_model").to_numpy())
     assert np.all(np.abs(t.column("snr").to_numpy()[ok] / SNR - 1) < 0.3)
-    np.testing.assert_allclose(t.column("noise_sigma").to_numpy(), reference[1].column("noise_sigma").to_numpy(), rtol=1e-12)
+    np.testing.assert_allclose(t.column("noise_sigma").to_numpy()[ok], reference[1].column("noise_sigma").to_numpy()[ok], rtol=1e-12)
 
 
 # --------------------------------------------------------------------------------------
@@ -227,7 +238,7 @@ def test_bad_input_raises_typed_errors(tmp_path, data, files):
     w = np.ones_like(img)
     w[3, 0, 0] = -1.0
     fits.HDUList([fits.PrimaryHDU(img), fits.ImageHDU(w, name="WEIGHT")]).writeto(tmp_path / "negw.fits")
-    with pytest.raises(ShapesValueError, match=r"WEIGHT .* finite and > 0.*object 3"):
+    with pytest.raises(ShapesValueError, match=r"WEIGHT .* finite and >= 0.*object 3"):
         cat.read_stamps(tmp_path / "negw.fits")
     np.savez(tmp_path / "meta.npz", images=img, noise_sigma=sig, tag=np.zeros((N, 2)))
     with pytest.raises(ShapesShapeError, match="metadata .*'tag'"):

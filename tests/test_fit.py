@@ -346,7 +346,8 @@ def test_fast_path_objective_is_the_models_whole_log_density():
     mask = np.ones((10, 10), bool)
     mask[0, :4] = False
     model, kw = numpyro.handlers.scale(_pulled_and_tempered, 3.0), dict(flux=FLUX, mask=mask)
-    res = fit_map(model, st.image, noise_sigma=st.noise_sigma, method="fast", fallback=False, **kw)
+    # ``mask`` is also fit_map's own option: the model's keywords go in model_kwargs=
+    res = fit_map(model, st.image, noise_sigma=st.noise_sigma, method="fast", fallback=False, model_kwargs=kw)
     assert res.status_counts()["CONVERGED"] == n, res.status_counts()
 
     def check(img, e):
@@ -420,9 +421,9 @@ def test_bad_and_extreme_inputs_give_flags_or_typed_errors(key):
     # (batches of 3 throughout: one compilation serves all these cases)
     zero = fit_map(galaxy_model, jnp.zeros((3, 10, 10)), noise_sigma=sigma, **kw)
     assert zero.status_names() == ["CONVERGED"] * 3 and np.all(np.isfinite(np.asarray(zero.flat)))
-    # pure noise (S/N -> 0): the MAP is the prior's mode, e = 0
+    # pure noise (S/N -> 0): the MAP is the prior's mode, e = 0, and the data say nothing about e
     noise_only = fit_map(galaxy_model, st.image, noise_sigma=1e6, **kw)
-    assert np.all(np.asarray(noise_only.converged))
+    assert noise_only.status_names() == ["LOW_INFORMATION"] * 3
     np.testing.assert_allclose(noise_only.params["e"], 0.0, atol=1e-6)
     # noise-free (S/N -> infinity): the truth, to high precision
     clean = sims.noiseless_stamps(jnp.tile(E_REF, (3, 1))).image

@@ -64,14 +64,15 @@ def test_imports_inside_the_package_flow_one_way():
 def test_fit_map_signature_is_unchanged():
     sig = inspect.signature(fit_mod.fit_map)
     expected = [
-        ("model", inspect.Parameter.empty), ("images", inspect.Parameter.empty), ("noise_sigma", inspect.Parameter.empty),
-        ("radii", (0.25, 0.5, 0.75, 0.9, 0.97)), ("n_angles", 8), ("n_starts", 3), ("maxiter", 50), ("gtol", 1e-5),
+        ("model", inspect.Parameter.empty), ("images", inspect.Parameter.empty), ("noise_sigma", None), ("mask", None),
+        ("weight", None), ("radii", (0.25, 0.5, 0.75, 0.9, 0.97)), ("n_angles", 8), ("n_starts", 3), ("maxiter", 50), ("gtol", 1e-5),
         ("newton_steps", None), ("tol", 1e-16), ("boundary", 1e-3), ("edge_radii", (0.99, 0.995, 0.999)), ("batch_size", "auto"),
         ("key", None), ("nan_policy", "raise"), ("method", "robust"), ("iterations", None), ("exact_steps", 3), ("quick", "auto"),
-        ("fallback", True), ("coarse_kwargs", "auto"), ("screen_gap", 5.0), ("model_kwargs", inspect.Parameter.empty),
+        ("fallback", True), ("coarse_kwargs", "auto"), ("screen_gap", 5.0), ("model_kwargs", None),
+        ("kwargs", inspect.Parameter.empty),
     ]
     assert [(p.name, p.default) for p in sig.parameters.values()] == expected
-    assert list(fit_mod.FitOptions._fields) == [n for n, _ in expected[3:-1]]
+    assert list(fit_mod.FitOptions._fields) == [n for n, _ in expected[5:-2]]
 
 
 def test_gaussian_observation_is_named_and_still_unpacks():

@@ -368,7 +368,7 @@ def test_flux_conservation_big_stamp():
         size = rng.uniform(0.5, 2.5)
         psf = None if i % 2 else 0.7
         scale = 1.0 if i % 3 else 0.5
-        flux = rng.uniform(-3.0, 10.0)
+        flux = rng.uniform(0.1, 10.0)
         n = 48 if scale == 1.0 else 96
         center = np.array([0.5 * n * scale, 0.5 * n * scale]) + rng.uniform(-1, 1, 2)
         img = gaussian_image(e, size, flux, shape=(n, n), center=center, psf_sigma=psf, pixel_scale=scale)

@@ -54,7 +54,7 @@ from .tables import column_descriptions, read_table
 from .run import CatalogueSummary, run_catalogue
 
 # the constants and private helpers, importable from the package as from the module it replaces
-from .chunk import _KWARGS, _SNR_RUNNERS, _laplace_sd, _meta_name, _model_kwargs, _model_snr, _reference_setup  # noqa: F401
+from .chunk import _KWARGS, _laplace_sd, _meta_name, _model_kwargs, _reference_setup  # noqa: F401
 from .config import _STATUS_WIDTH, _STEM_ORDER, _STEMS, _as_names, _config_json, _flat_names, _positive_float  # noqa: F401
 from .run import CHUNK_DELAY_ENV, FORMAT_VERSION, _FIT_LOCK, _looks_like_parts, _manifest, _manifest_diff  # noqa: F401
 from .run import _run_dask, _run_part, _run_serial, _take, _versions, _write_json  # noqa: F401

@@ -62,33 +62,6 @@ def _reference_setup(config: CatalogueConfig, stamp_shape):
     return Setup(shape=tuple(int(v) for v in stamp_shape), size=config.size, peak=1.0 if peak is None else float(peak), e_ref=e_ref)
 
 
-#: Compiled model-S/N programs by model and fixed arguments.
-_SNR_RUNNERS: dict = {}
-
-
-def _model_snr(fit) -> np.ndarray:
-    r"""Miller S/N of each fitted model over its own noise, $\sqrt{\sum_i \mu_i(\hat\theta)^2/\sigma_i^2}$."""
-    import jax
-    import jax.numpy as jnp
-    from jax.flatten_util import ravel_pytree
-
-    from ..fit import _freeze, _Ref, gaussian_observation, map_chunks
-
-    spec = fit.spec
-    key = (_Ref(spec.model), _freeze(spec.model_kwargs), spec.names, spec.shapes)
-    if key not in _SNR_RUNNERS:
-        _, unravel = ravel_pytree({n: jnp.zeros(s) for n, s in zip(spec.names, spec.shapes)})
-        kwargs = dict(spec.model_kwargs)
-
-        def one(flat, sig):
-            loc, scale, w, _ = gaussian_observation(spec.model, unravel(flat), "image", noise_sigma=sig, **kwargs)
-            return jnp.sqrt(jnp.sum(w * (loc / scale) ** 2))
-
-        _SNR_RUNNERS[key] = (spec.model, jit(jax.vmap(one)))
-    run = _SNR_RUNNERS[key][1]
-    return np.asarray(map_chunks(run, (jnp.asarray(fit.flat), jnp.asarray(fit.noise_sigma)), int(fit.flat.shape[0])))
-
-
 def _laplace_sd(hessian: np.ndarray) -> np.ndarray:
     """``sqrt(diag(H^{-1}))`` per row where ``H`` is finite and positive definite, else NaN."""
     n, k = hessian.shape[0], hessian.shape[-1]
@@ -128,8 +101,11 @@ def fit_chunk(source: StampSource, config: CatalogueConfig, start: int, stop: in
     require_x64("fit_chunk")
     chunk = source.read(start, stop)
     m = chunk.images.shape[0]
-    finite = np.all(np.isfinite(chunk.images.reshape(m, -1)), axis=1)
     images, sigma = chunk.images, chunk.noise_sigma
+    if np.ndim(sigma) >= 2 and not np.all(np.isfinite(sigma)):
+        # a zero weight (sigma = inf) marks a pixel that does not count: its value may be NaN
+        images = np.where(np.isfinite(np.broadcast_to(sigma, images.shape)), images, 0.0)
+    finite = np.all(np.isfinite(images.reshape(m, -1)), axis=1)
     if not finite.all() and finite.any():
         j = int(np.flatnonzero(finite)[0])
         images = np.where(finite[:, None, None], images, images[j])
@@ -156,7 +132,7 @@ def fit_chunk(source: StampSource, config: CatalogueConfig, start: int, stop: in
             status = np.where(finite, np.asarray(fit.status), FitStatus.NON_FINITE).astype(np.int16)
             lp, gn, dec = (np.where(finite, np.asarray(a, dtype=np.float64), np.nan) for a in (fit.log_density, fit.grad_norm, fit.decrement))
             nit = np.where(finite, np.asarray(fit.n_iter), 0).astype(np.int32)
-            snr_m = np.where(finite, _model_snr(fit), np.nan)
+            snr_m = np.where(finite, np.asarray(fit.s2n), np.nan)  # the fitted model's S/N, MapFit.s2n
             sd = _laplace_sd(hess)
             flat = np.where(finite[:, None], flat, np.nan)
             sd = np.where(finite[:, None], sd, np.nan)

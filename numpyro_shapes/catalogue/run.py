@@ -3,18 +3,23 @@ r"""Running a catalogue: the manifest, resuming, and the serial and Dask runners
 :func:`run_catalogue` cuts the input into chunks of ``chunk_size`` rows, writes a manifest (input
 fingerprint, configuration, versions) into the part folder, computes every chunk whose part file
 is missing (in this process or as Dask tasks: :func:`_run_part`, addressed by its module path
-``numpyro_shapes.catalogue.run._run_part``) and assembles the table.
+``numpyro_shapes.catalogue.run._run_part``) and assembles the table. The whole run holds an
+exclusive lock on the output (:func:`_output_lock`, ``<output>.lock``), so that a second run on
+the same output is refused instead of racing the first over its part files.
 """
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import shutil
+import socket
 import sys
 import threading
 import time
 import uuid
+import warnings
 from pathlib import Path
 from typing import Any, Iterator, NamedTuple, Sequence
 
@@ -31,6 +36,14 @@ from .tables import _arrow_table, _assemble, _output_format, _part_name, column_
 CHUNK_DELAY_ENV = "NUMPYRO_SHAPES_CHUNK_DELAY"
 #: Version of the part-file layout and manifest.
 FORMAT_VERSION = 1
+#: Suffix of the lock file held next to the output by a running catalogue: ``<output>.lock``.
+LOCK_SUFFIX = ".lock"
+
+try:  # POSIX
+    import fcntl
+except ImportError:  # pragma: no cover (Windows)
+    fcntl = None
+    import msvcrt
 
 
 # --------------------------------------------------------------------------------------
@@ -81,6 +94,112 @@ def _write_json(path: Path, obj: dict) -> None:
     tmp = path.with_name(f".tmp-{path.name}-{os.getpid()}-{uuid.uuid4().hex}")
     tmp.write_text(json.dumps(obj, indent=1, sort_keys=True))
     os.replace(tmp, path)
+
+
+# --------------------------------------------------------------------------------------
+# one run per output
+# --------------------------------------------------------------------------------------
+
+
+def _lock_path(output: Path) -> Path:
+    """The lock file of ``output``: ``<output>.lock`` beside it."""
+    return output.with_name(output.name + LOCK_SUFFIX)
+
+
+def _try_lock(fd: int) -> bool:
+    """Take an exclusive lock on the open file ``fd`` without waiting; ``False`` if another holds it."""
+    try:
+        if fcntl is not None:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        else:  # pragma: no cover (Windows): one byte past the holder's note, so that others can read the note
+            os.lseek(fd, 1 << 20, os.SEEK_SET)
+            msvcrt.locking(fd, msvcrt.LK_NBLCK, 1)
+    except (BlockingIOError, PermissionError):
+        return False
+    return True
+
+
+def _lock_holder(path: Path) -> str:
+    """``"pid N on HOST"`` from the note in the lock file ``path``, or ``"pid unknown"``."""
+    try:
+        note = json.loads(path.read_text())
+        return f"pid {int(note['pid'])} on {note['host']}"
+    except (OSError, ValueError, KeyError, TypeError):
+        return "pid unknown"
+
+
+@contextlib.contextmanager
+def _output_lock(output: Path) -> Iterator[Path]:
+    """Hold the exclusive lock of ``output`` (:func:`_lock_path`) for the body of a ``with``.
+
+    Two runs on one output would compute and replace each other's part files, and one would
+    assemble (or remove) parts the other is writing. The lock is an advisory lock on the open
+    lock file (``fcntl.flock``; ``msvcrt.locking`` on Windows), not the file's existence: the
+    system releases it when its process ends, however it ends, so a lock file left behind by a
+    killed run blocks no later run. The file holds a note of the holder (pid and host) for the
+    refusal message, and is removed on release, while still locked. A run that locked a file just
+    removed by the previous holder sees that the path no longer names it and locks the new one.
+    Where the file system refuses locks (some network file systems), the run goes on unlocked
+    with a warning.
+
+    Args:
+        output: the catalogue's output table; its folder is created.
+
+    Yields:
+        The lock file.
+
+    Raises:
+        ShapesValueError: another run holds the lock (the message names the output and the
+            holder's pid), or the output's folder or lock file cannot be created.
+    """
+    path = _lock_path(output)
+    fd = _acquire_lock(output, path)
+    try:
+        if fd is not None:
+            os.ftruncate(fd, 0)
+            os.lseek(fd, 0, os.SEEK_SET)
+            os.write(fd, json.dumps({"pid": os.getpid(), "host": socket.gethostname()}).encode())
+        yield path
+    finally:
+        if fd is not None:
+            with contextlib.suppress(OSError):  # Windows keeps an open file: it stays, unlocked
+                path.unlink()
+            os.close(fd)
+
+
+def _acquire_lock(output: Path, path: Path) -> int | None:
+    """The open, locked lock file ``path`` of ``output`` (see :func:`_output_lock`); ``None``
+    where the file system has no locks."""
+    try:
+        output.parent.mkdir(parents=True, exist_ok=True)
+    except OSError as err:  # a file in the path, no permission, a read-only disk
+        why = f"{str(output.parent)!r} is a file" if isinstance(err, FileExistsError) else (err.strerror or err)
+        raise ShapesValueError(f"output {str(output)!r}: cannot create its folder ({why})") from None
+    while True:
+        try:
+            fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o644)
+        except OSError as err:
+            raise ShapesValueError(f"output {str(output)!r}: cannot create its lock file {str(path)!r} ({err.strerror or err})") from None
+        try:
+            locked = _try_lock(fd)
+        except OSError as err:  # no locks on this file system
+            os.close(fd)
+            warnings.warn(f"output {str(output)!r}: cannot lock {str(path)!r} ({err.strerror or err}); "
+                          "running without a lock: start one run per output at a time", stacklevel=4)
+            return None
+        if not locked:
+            os.close(fd)
+            raise ShapesValueError(
+                f"output {str(output)!r} is in use: another catalogue run ({_lock_holder(path)}) holds its lock "
+                f"{str(path)!r}. Wait for that run to finish (the lock is released when its process ends), "
+                "or give this run another output"
+            )
+        try:
+            if os.path.samestat(os.fstat(fd), os.stat(path)):
+                return fd
+        except OSError:
+            pass
+        os.close(fd)  # removed by the holder that released it in between: lock the file now at the path
 
 
 # --------------------------------------------------------------------------------------
@@ -212,8 +331,11 @@ def run_catalogue(
 
     Raises:
         ShapesValueError / ShapesShapeError: bad input (see :func:`read_stamps`), bad options,
-            an existing output without ``overwrite``, or part files of a different input or
-            configuration.
+            an existing output without ``overwrite``, part files of a different input or
+            configuration, an output (or part folder) that cannot be created, or another run
+            on the same output: each run holds ``<output>.lock`` (:func:`_output_lock`) from
+            before its first write to its end, and a second run is refused at once, before
+            it writes or removes anything (``overwrite`` included).
         ShapesPrecisionError: an in-process run with x64 off.
     """
     t_start = time.perf_counter()
@@ -231,76 +353,80 @@ def run_catalogue(
         require_x64("run_catalogue")
     parts = Path(parts_dir) if parts_dir is not None else output.with_name(output.name + ".parts")
 
-    if overwrite:
-        if output.exists():
-            output.unlink()
-        if parts.exists():
+    with _output_lock(output):  # one run per output: refused here, before anything is written
+        if overwrite:
+            if output.exists():
+                output.unlink()
+            if parts.exists():
+                if not _looks_like_parts(parts):
+                    raise ShapesValueError(f"parts_dir {str(parts)!r} holds files that are not catalogue parts; not removing it")
+                shutil.rmtree(parts)
+        manifest = _manifest(source, config)
+        mpath = parts / "manifest.json"
+        if parts.exists() and mpath.exists():
+            if not resume:
+                raise ShapesValueError(f"{str(parts)!r} holds parts of an earlier run; pass resume=True (default) to finish it or overwrite=True (--overwrite) to start again")
+            old = json.loads(mpath.read_text())
+            diff = _manifest_diff(old, manifest)
+            if diff:
+                raise ShapesValueError(
+                    f"refusing to resume into {str(parts)!r}: its parts were made from a different input or configuration ("
+                    + "; ".join(diff) + "). Use the same input and options, or overwrite=True (--overwrite) to start again"
+                )
+        else:
+            if output.exists():
+                raise ShapesValueError(f"output {str(output)!r} exists; pass overwrite=True (--overwrite) to replace it")
+            try:
+                parts.mkdir(parents=True, exist_ok=True)
+            except OSError as err:  # a file in the path, no permission, a read-only disk
+                raise ShapesValueError(f"parts_dir {str(parts)!r}: cannot create the part folder ({err.strerror or err})") from None
             if not _looks_like_parts(parts):
-                raise ShapesValueError(f"parts_dir {str(parts)!r} holds files that are not catalogue parts; not removing it")
+                raise ShapesValueError(f"parts_dir {str(parts)!r} is not empty and holds no manifest; choose another folder")
+            _write_json(mpath, manifest)
+        for f in parts.glob(".tmp-*"):  # leftovers of a killed run
+            f.unlink(missing_ok=True)
+
+        n, cs, n_chunks = source.n, config.chunk_size, manifest["n_chunks"]
+        # a part file exists only once complete (os.replace); its rows are checked at assembly
+        present = {e.name for e in os.scandir(parts) if e.name.startswith("part-")}
+        todo = [c for c in range(n_chunks) if _part_name(c) not in present]
+        del present
+        reused = n_chunks - len(todo)
+        todo_rows = sum(min(n, (c + 1) * cs) - c * cs for c in todo)
+        cache = str(Path(compile_cache).resolve()) if compile_cache is not None else None
+        if cache is not None and not distributed:
+            from .._xla import enable_compilation_cache
+
+            enable_compilation_cache(cache)
+        base = {"source": source, "config": _config_json(config), "parts": str(parts.resolve()),
+                "enable_x64": distributed, "compile_cache": cache if distributed else None}
+        tasks = ({**base, "chunk": c, "start": c * cs, "stop": min(n, (c + 1) * cs)} for c in todo)  # lazy: 10^6 chunks are fine
+
+        t_fit = time.perf_counter()
+        show = (sys.stderr.isatty() if progress is None else bool(progress))
+        from tqdm.auto import tqdm
+
+        bar = tqdm(total=n, initial=n - todo_rows, unit="gal", disable=not show, desc="fit", smoothing=0.1)
+        try:
+            with open(parts / "log.jsonl", "a") as log:
+                runner = _run_dask(tasks, scheduler, dask_workers) if distributed else _run_serial(tasks)
+                for res in runner:
+                    log.write(json.dumps({k: res[k] for k in ("chunk", "rows", "seconds", "pid")}) + "\n")
+                    log.flush()
+                    bar.update(res["rows"])
+        finally:
+            bar.close()
+        fit_s = time.perf_counter() - t_fit
+
+        meta_json = {k: manifest[k] for k in ("config", "versions", "input")}
+        descriptions = column_descriptions(config, per_pixel_noise=source.per_pixel_noise)
+        counts = _assemble(parts, output, n_chunks, cs, n, meta_json, descriptions)
+        kept = parts
+        if not keep_parts:
             shutil.rmtree(parts)
-    manifest = _manifest(source, config)
-    mpath = parts / "manifest.json"
-    if parts.exists() and mpath.exists():
-        if not resume:
-            raise ShapesValueError(f"{str(parts)!r} holds parts of an earlier run; pass resume=True (default) to finish it or overwrite=True (--overwrite) to start again")
-        old = json.loads(mpath.read_text())
-        diff = _manifest_diff(old, manifest)
-        if diff:
-            raise ShapesValueError(
-                f"refusing to resume into {str(parts)!r}: its parts were made from a different input or configuration ("
-                + "; ".join(diff) + "). Use the same input and options, or overwrite=True (--overwrite) to start again"
-            )
-    else:
-        if output.exists():
-            raise ShapesValueError(f"output {str(output)!r} exists; pass overwrite=True (--overwrite) to replace it")
-        parts.mkdir(parents=True, exist_ok=True)
-        if not _looks_like_parts(parts):
-            raise ShapesValueError(f"parts_dir {str(parts)!r} is not empty and holds no manifest; choose another folder")
-        _write_json(mpath, manifest)
-    for f in parts.glob(".tmp-*"):  # leftovers of a killed run
-        f.unlink(missing_ok=True)
-
-    n, cs, n_chunks = source.n, config.chunk_size, manifest["n_chunks"]
-    # a part file exists only once complete (os.replace); its rows are checked at assembly
-    present = {e.name for e in os.scandir(parts) if e.name.startswith("part-")}
-    todo = [c for c in range(n_chunks) if _part_name(c) not in present]
-    del present
-    reused = n_chunks - len(todo)
-    todo_rows = sum(min(n, (c + 1) * cs) - c * cs for c in todo)
-    cache = str(Path(compile_cache).resolve()) if compile_cache is not None else None
-    if cache is not None and not distributed:
-        from .._xla import enable_compilation_cache
-
-        enable_compilation_cache(cache)
-    base = {"source": source, "config": _config_json(config), "parts": str(parts.resolve()),
-            "enable_x64": distributed, "compile_cache": cache if distributed else None}
-    tasks = ({**base, "chunk": c, "start": c * cs, "stop": min(n, (c + 1) * cs)} for c in todo)  # lazy: 10^6 chunks are fine
-
-    t_fit = time.perf_counter()
-    show = (sys.stderr.isatty() if progress is None else bool(progress))
-    from tqdm.auto import tqdm
-
-    bar = tqdm(total=n, initial=n - todo_rows, unit="gal", disable=not show, desc="fit", smoothing=0.1)
-    try:
-        with open(parts / "log.jsonl", "a") as log:
-            runner = _run_dask(tasks, scheduler, dask_workers) if distributed else _run_serial(tasks)
-            for res in runner:
-                log.write(json.dumps({k: res[k] for k in ("chunk", "rows", "seconds", "pid")}) + "\n")
-                log.flush()
-                bar.update(res["rows"])
-    finally:
-        bar.close()
-    fit_s = time.perf_counter() - t_fit
-
-    meta_json = {k: manifest[k] for k in ("config", "versions", "input")}
-    descriptions = column_descriptions(config, per_pixel_noise=source.per_pixel_noise)
-    counts = _assemble(parts, output, n_chunks, cs, n, meta_json, descriptions)
-    kept = parts
-    if not keep_parts:
-        shutil.rmtree(parts)
-        kept = None
-    return CatalogueSummary(output, n, n_chunks, len(todo), reused, counts, time.perf_counter() - t_start,
-                            todo_rows / fit_s if todo_rows and fit_s > 0 else float("nan"), kept)
+            kept = None
+        return CatalogueSummary(output, n, n_chunks, len(todo), reused, counts, time.perf_counter() - t_start,
+                                todo_rows / fit_s if todo_rows and fit_s > 0 else float("nan"), kept)
 
 
 def _run_serial(tasks: Iterator[dict]) -> Iterator[dict]:

@@ -118,7 +118,11 @@ class StampSource:
             meta = {c: ext[c] for c in self.meta_columns}
             if self.has_id:
                 ids = ext["id"]
-        sigma = 1.0 / np.sqrt(nz) if self.noise == "weight" else nz
+        if self.noise == "weight":
+            with np.errstate(divide="ignore"):
+                sigma = 1.0 / np.sqrt(nz)  # a zero weight: sigma = inf, a pixel that does not count
+        else:
+            sigma = nz
         return StampChunk(start, images, sigma, ids, meta)
 
     def fingerprint(self) -> dict:
@@ -235,8 +239,9 @@ def _fingerprint(path: str) -> dict:
     return {"size": size, "sha256": h.hexdigest(), "sampled": True}
 
 
-def _check_noise_values(name: str, noise, layout: str, n: int, block: int = 65536) -> None:
-    """Stream over the noise (bounded memory): every value finite and > 0."""
+def _check_noise_values(name: str, noise, layout: str, n: int, block: int = 65536, zero_ok: bool = False) -> None:
+    """Stream over the noise (bounded memory): every value finite and > 0 (``zero_ok``: >= 0,
+    a weight map whose zeros mark pixels that do not count)."""
     if layout == "scalar":
         blocks: Iterator = iter([(0, np.asarray(noise[()], dtype=float).reshape(1))])
     elif layout == "shared":
@@ -245,12 +250,13 @@ def _check_noise_values(name: str, noise, layout: str, n: int, block: int = 6553
         step = block if layout == "object" else max(1, block // 64)
         blocks = ((i, np.asarray(noise[i : min(i + step, n)], dtype=float)) for i in range(0, n, step))
     for i0, a in blocks:
-        good = np.isfinite(a) & (a > 0)
+        good = np.isfinite(a) & ((a >= 0) if zero_ok else (a > 0))
         if not good.all():
             flat = np.flatnonzero(~good.reshape(a.shape[0], -1).all(axis=1)) if a.ndim > 1 and layout != "shared" else np.flatnonzero(~good.ravel())
             where = f"object {i0 + int(flat[0])}" if layout in ("object", "pixel") else "the map"
             bad = a[~good].ravel()[:3].tolist()
-            raise ShapesValueError(f"{name} must be finite and > 0 everywhere; {where} has {bad}")
+            rule = ">= 0 (0: a pixel that does not count)" if zero_ok else "> 0"
+            raise ShapesValueError(f"{name} must be finite and {rule} everywhere; {where} has {bad}")
 
 
 def _noise_layout(name: str, shape: tuple, n: int, stamp: tuple) -> str:
@@ -298,7 +304,8 @@ def read_stamps(path: str | os.PathLike, *, meta: str | os.PathLike | None = Non
         path: the stamp file.
         meta: optional metadata table (Parquet or FITS binary table, ``n`` rows), replacing
             any metadata inside the stamp file.
-        validate: stream once over the noise to check it is finite and > 0 everywhere.
+        validate: stream once over the noise to check it is finite and > 0 everywhere (a
+            weight map may hold zeros: pixels that do not count, whose values may be NaN).
 
     Returns:
         :class:`StampSource`.
@@ -323,7 +330,8 @@ def read_stamps(path: str | os.PathLike, *, meta: str | os.PathLike | None = Non
         src = _attach_meta(src, Path(meta))
     if validate:
         with _opened(src) as arrays:
-            _check_noise_values(src.locator["noise_name"], arrays["noise"], src.noise_layout, src.n)
+            _check_noise_values(src.locator["noise_name"], arrays["noise"], src.noise_layout, src.n,
+                                zero_ok=src.noise == "weight" and src.noise_layout in ("shared", "pixel"))
     return src
 
 

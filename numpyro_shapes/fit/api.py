@@ -11,20 +11,24 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ..errors import ShapesShapeError, ShapesValueError, check_image, check_integer, check_positive, require_x64
+from ..errors import ShapesShapeError, ShapesValueError, check_image, check_integer, check_noise_sigma, require_x64
+from ..inputs import as_stamps
 from .chunks import _FALLBACK_CHUNK, _REFIT_CHUNK, _run_chunks, _set_rows, auto_batch_size
 from .fast import FastFit, FastSettings
 from .problem import _spec_of
-from .results import ELLIPTICITY_SITES, FitStatus, MapFit
+from .results import ELLIPTICITY_SITES, FitStatus, MapFit, _site_index
+from .status import LOW_INFORMATION_SIGMA, e_information_sigma
 from .robust import RobustSettings
 from .runners import _check_fixed_scale, _runner
 
 
 def fit_map(
     model: Callable,
-    images: jax.Array,
+    images: Any,
     *,
-    noise_sigma: jax.Array,
+    noise_sigma: jax.Array | None = None,
+    mask: jax.Array | None = None,
+    weight: jax.Array | None = None,
     radii: tuple[float, ...] = (0.25, 0.5, 0.75, 0.9, 0.97),
     n_angles: int = 8,
     n_starts: int = 3,
@@ -44,16 +48,27 @@ def fit_map(
     fallback: bool = True,
     coarse_kwargs: dict | str | None = "auto",
     screen_gap: float | None = 5.0,
-    **model_kwargs: Any,
+    model_kwargs: dict | None = None,
+    **kwargs: Any,
 ) -> MapFit:
     r"""Mode of the posterior (or likelihood) of ``model`` for one stamp or a batch.
 
     Args:
         model: a NumPyro model taking ``image`` and ``noise_sigma`` keywords with an observed
             site ``image`` (e.g. :func:`~numpyro_shapes.models.galaxy_model`).
-        images: ``(ny, nx)`` or ``(n, ny, nx)``.
-        noise_sigma: pixel noise: a scalar, ``(n,)`` per galaxy, a ``(ny, nx)`` map, or
-            ``(n, ny, nx)`` maps.
+        images: ``(ny, nx)`` or ``(n, ny, nx)`` array, a ``numpy.ma.MaskedArray`` (masked
+            pixels do not count), a ``galsim.Image`` or a list of them (their pixel scale is
+            passed to the model as ``pixel_scale``; :func:`~numpyro_shapes.inputs.as_stamps`).
+        noise_sigma: pixel noise (> 0; ``inf``: a pixel of zero weight): a scalar, ``(n,)``
+            per galaxy, a ``(ny, nx)`` map, or ``(n, ny, nx)`` maps.
+        mask: boolean ``(ny, nx)`` map or ``(n, ny, nx)`` maps (one per galaxy), ``True`` where
+            a pixel is used; folded into ``noise_sigma`` as ``inf`` where ``False``.
+        weight: instead of ``noise_sigma``: inverse-variance map(s) $w_p = 1/\sigma_p^2$,
+            ``(ny, nx)`` or ``(n, ny, nx)``, with 0 for a bad pixel (a survey weight map).
+            A pixel that does not count is left out of the fit and, through
+            :attr:`MapFit.noise_sigma`, of the noise-bias correction; its value may be NaN.
+            The model's observation must take ``inf`` noise as zero weight, as
+            :func:`~numpyro_shapes.models.pixel_noise` does (``galaxy_model`` uses it).
         radii: radii of the polar grid of candidate ellipticities (1-D models: ``±radii``).
         n_angles: angles per radius of that grid.
         n_starts: BFGS runs per galaxy, from the best candidates (the log density is
@@ -115,7 +130,11 @@ def fit_map(
             ``fallback``). The grid is evaluated with the model's ``screen_kwargs`` attribute
             as model arguments (``galaxy_model``: ``{"quad_order": 2}``), unless
             ``model_kwargs`` sets any of them. ``None`` switches the screen off.
-        **model_kwargs: fixed arguments of ``model`` (``flux=``, ``prior=``, ``free=``, ...).
+        model_kwargs: fixed keyword arguments of ``model`` (``flux=``, ``prior=``, ``free=``,
+            ...), kept apart from the fitter's own options: a model keyword that is also an
+            option of :func:`fit_map` (``mask``, ``key``, ``method``, ``tol``, ...) goes here.
+        **kwargs: more fixed keyword arguments of ``model`` (merged with ``model_kwargs``; a
+            name in both is an error).
 
     Returns:
         :class:`MapFit` with a leading galaxy axis (length 1 for a single stamp).
@@ -125,8 +144,41 @@ def fit_map(
         ShapesValueError / ShapesShapeError: bad images or ``noise_sigma``.
     """
     args = dict(locals())
-    model, images, noise_sigma, model_kwargs = (args.pop(k) for k in ("model", "images", "noise_sigma", "model_kwargs"))
+    model, images, noise_sigma, mask, weight, given, extra = (
+        args.pop(k) for k in ("model", "images", "noise_sigma", "mask", "weight", "model_kwargs", "kwargs"))
+    model_kwargs = _model_kwargs(given, extra)
+    images, noise_sigma, model_kwargs = _inputs(model, images, noise_sigma, mask, weight, model_kwargs)
     return _fit_map(None, model, images, noise_sigma, model_kwargs, FitOptions(**args)).fit
+
+
+def _model_kwargs(given: dict | None, extra: dict) -> dict:
+    """The model's keyword arguments: ``model_kwargs=`` and the other keywords, merged."""
+    if given is not None and not isinstance(given, dict):
+        raise ShapesValueError(f"model_kwargs must be a dict of the model's keyword arguments, got {type(given).__name__}")
+    both = sorted(set(given or {}) & set(extra))
+    if both:
+        raise ShapesValueError(f"model argument(s) {both} given both in model_kwargs= and as keywords; give each once")
+    return {**(given or {}), **extra}
+
+
+def _inputs(model: Callable, images: Any, noise_sigma: Any, mask: Any, weight: Any, model_kwargs: dict) -> tuple[Any, Any, dict]:
+    """Images, masks and weights as :func:`_fit_map` takes them: pixel values and one noise map
+    (``inf`` where a pixel does not count, :func:`~numpyro_shapes.inputs.as_stamps`), and a
+    galsim.Image's pixel scale given to the model as ``pixel_scale``."""
+    stamps = as_stamps(images, noise_sigma=noise_sigma, weight=weight, mask=mask)
+    if stamps.pixel_scale is not None:
+        given = model_kwargs.get("pixel_scale")
+        if given is not None and not np.isclose(float(given), stamps.pixel_scale, rtol=1e-12, atol=0.0):
+            raise ShapesValueError(f"pixel_scale={given!r} differs from the galsim.Image's pixel scale {stamps.pixel_scale!r}")
+        params = inspect.signature(model).parameters
+        takes = "pixel_scale" in params or any(p.kind is p.VAR_KEYWORD for p in params.values())
+        if takes:
+            model_kwargs = {**model_kwargs, "pixel_scale": stamps.pixel_scale}
+        elif stamps.pixel_scale != 1.0:
+            raise ShapesValueError(
+                f"the galsim.Image has pixel scale {stamps.pixel_scale!r}, but the model takes no pixel_scale "
+                "argument: give it one, or pass the image's array in the model's own pixel units")
+    return stamps.images, stamps.noise_sigma, model_kwargs
 
 
 class FitOptions(NamedTuple):
@@ -170,12 +222,15 @@ class _Batch(NamedTuple):
     per_gal: bool  # whether sig has a galaxy axis
 
 
-def _fit_with(at_mode, model, images, *, noise_sigma, **kwargs) -> FitRun:
+def _fit_with(at_mode, model, images, **kwargs) -> FitRun:
     """:func:`_fit_map` with :func:`fit_map`'s arguments and defaults (``kwargs``: its options and the model's)."""
-    bound = inspect.signature(fit_map).bind(model, images, noise_sigma=noise_sigma, **kwargs)
+    bound = inspect.signature(fit_map).bind(model, images, **kwargs)
     bound.apply_defaults()
     a = dict(bound.arguments)
-    model, images, noise_sigma, model_kwargs = (a.pop(k) for k in ("model", "images", "noise_sigma", "model_kwargs"))
+    model, images, noise_sigma, mask, weight, given, extra = (
+        a.pop(k) for k in ("model", "images", "noise_sigma", "mask", "weight", "model_kwargs", "kwargs"))
+    model_kwargs = _model_kwargs(given, extra)
+    images, noise_sigma, model_kwargs = _inputs(model, images, noise_sigma, mask, weight, model_kwargs)
     return _fit_map(at_mode, model, images, noise_sigma, model_kwargs, FitOptions(**a))
 
 
@@ -191,7 +246,7 @@ def _batch(images, noise_sigma, nan_policy: str) -> _Batch:
     if len(shape) == 2:
         images = images[None]
     n, ny, nx = images.shape
-    check_positive("noise_sigma", noise_sigma)
+    check_noise_sigma("noise_sigma", noise_sigma)
     sig = jnp.asarray(noise_sigma, dtype=jnp.float64)
     if sig.ndim == 1:
         if sig.shape[0] != n:
@@ -307,9 +362,26 @@ def _fit_map(at_mode, model, images, noise_sigma, model_kwargs, opts: FitOptions
             raise ShapesValueError("at_mode needs method='fast'")
         out = _run_chunks(_runner(model, model_kwargs, robust, per_gal), images, sig, per_gal, int(batch_size))
         extra, fast_rows = None, np.zeros(n, bool)
+    out = _flag_low_information(out, spec)
     out = jax.tree_util.tree_map(jax.device_put, out)
     noise_out = sig if per_gal else jnp.broadcast_to(sig, (n,) + sig.shape)
     return FitRun(MapFit(**out._asdict(), noise_sigma=noise_out, spec=spec), extra, fast_rows)
+
+
+def _flag_low_information(out, spec):
+    """``CONVERGED`` (or ``NOT_A_MAXIMUM``) rows whose ellipticity the likelihood cannot place
+    within the unit disk become ``LOW_INFORMATION`` (:func:`~numpyro_shapes.fit.status.e_information_sigma`), after
+    every pass, so the fast path does not refit them."""
+    if out.fisher is None or not any(k in ELLIPTICITY_SITES for k in spec.names):
+        return out
+    status = np.array(out.status)
+    sigma_e = e_information_sigma(out.fisher, _site_index(spec, ELLIPTICITY_SITES))
+    # a flat likelihood has no strict maximum either: the lack of information is the reason
+    low = np.isin(status, (FitStatus.CONVERGED, FitStatus.NOT_A_MAXIMUM)) & (sigma_e >= LOW_INFORMATION_SIGMA)
+    if not low.any():
+        return out
+    status[low] = FitStatus.LOW_INFORMATION
+    return out._replace(status=jnp.asarray(status, dtype=jnp.int32))
 
 
 def _rival_settings(fast: FastSettings) -> FastSettings:

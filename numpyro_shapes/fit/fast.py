@@ -18,7 +18,7 @@ from .._xla import jit
 from .problem import _candidates, _flat_inverse, _latent_sites, gaussian_observation
 from .results import ELLIPTICITY_SITES, FitStatus, GalaxyFit
 from .screen import rival_basin, screen_grid
-from .status import _status
+from .status import _information, _status
 
 
 class FastSettings(NamedTuple):
@@ -72,6 +72,7 @@ class _Terms(NamedTuple):
     jac: jax.Array | None = None  # ∂μ_p/∂z_j
     hess_mu: jax.Array | None = None  # ∂²μ_p/∂z_j∂z_k
     f_raw: jax.Array | None = None
+    mean: jax.Array | None = None  # μ_p
 
 
 #: Relative slack in the step acceptance test of the fast path: within the quadratic region
@@ -199,7 +200,7 @@ def _fit_one_fast(image, noise_sigma, x_start=None, *, model, kwargs, opts: Fast
         if exact:
             h = h - jnp.einsum("p,pjk->jk", weight * r, hmu)
         out = _Terms(jnp.where(jnp.isfinite(f), f, jnp.inf), g, 0.5 * (h + h.T))
-        return out._replace(jac=jac, hess_mu=hmu, f_raw=f) if derivs else out
+        return out._replace(jac=jac, hess_mu=hmu, f_raw=f, mean=m) if derivs else out
 
     mean_x = lambda xf: mean(constrain(xf))  # noqa: E731
     mean_gn = (lambda xf: mean(constrain(xf), coarse_kw)) if coarse else mean_x  # noqa: E731
@@ -281,8 +282,9 @@ def _fit_one_fast(image, noise_sigma, x_start=None, *, model, kwargs, opts: Fast
     if not opts.judge_last:
         status = jnp.where((status == FitStatus.CONVERGED) & ~improves(at.f), jnp.int32(FitStatus.MAX_ITERATIONS), status)
     start = jnp.int32(RIVAL_START) if opts.given_start else best.astype(jnp.int32)
+    info = _information(at.jac, at.mean, weight)
     fit = GalaxyFit(theta, theta_flat, log_norm - at.f_raw, diag.grad_norm, diag.decrement, at.curv, jnp.int32(iterations),
-                    start, status)
+                    start, status, info.s2n, info.fisher)
     extra = None if opts.at_mode is None else opts.at_mode(theta_flat, at.jac, at.hess_mu, weight, lp_t)
     e_names = [k for k in names if k in ELLIPTICITY_SITES]
     if opts.screen is None or not e_names:

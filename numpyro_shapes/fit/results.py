@@ -34,6 +34,12 @@ class FitStatus(enum.IntEnum):
     #: ``method="fast"``: the global-mode screen found a second mode that the fit could not
     #: rank below this one (an equal log density, or a second fit from it that did not converge).
     MULTIMODAL = 5
+    #: A converged mode (or a flat stationary point) about which the data say (almost) nothing: the likelihood alone cannot
+    #: place the ellipticity within the unit disk (its Cramér–Rao standard deviation from the
+    #: Fisher information, :attr:`MapFit.fisher`, is at least
+    #: :data:`~numpyro_shapes.fit.status.LOW_INFORMATION_SIGMA`), so the mode is the prior's.
+    #: E.g. an empty stamp, a galaxy off its stamp, or every pixel masked.
+    LOW_INFORMATION = 6
 
 
 @jax.tree_util.register_static
@@ -61,7 +67,7 @@ class FitSpec:
 
 
 class MapFit(NamedTuple):
-    """Per-galaxy MAP/MLE results (leading axis: galaxies). A pytree: jit, vmap, save.
+    r"""Per-galaxy MAP/MLE results (leading axis: galaxies). A pytree: jit, vmap, save.
 
     Attributes:
         params: the mode in the model's own parameters, ``{site: (n, *site_shape)}``.
@@ -74,8 +80,15 @@ class MapFit(NamedTuple):
         n_iter: ``(n,)`` Newton polishing iterations used after BFGS.
         best_start: ``(n,)`` index of the start that won.
         status: ``(n,)`` :class:`FitStatus` codes.
-        noise_sigma: the pixel noise each galaxy was fitted with (broadcast to ``(n, ...)``).
+        noise_sigma: the pixel noise each galaxy was fitted with (broadcast to ``(n, ...)``;
+            ``inf`` where a pixel did not count).
         spec: the static :class:`FitSpec`.
+        s2n: ``(n,)`` S/N of the fitted model, $\nu = (\sum_p w_p\,\mu_p^2)^{1/2}$ with
+            $w_p = 1/\sigma_p^2$ over the pixels that count (the paper's S/N at the truth;
+            NaN for a non-Gaussian observation site).
+        fisher: ``(n, k, k)`` the likelihood's Fisher information at the mode in the model's
+            parameters, $F = J^\top W J$ with $J_{pj} = \partial\mu_p/\partial\theta_j$ (no
+            prior; NaN for a non-Gaussian observation site).
     """
 
     params: dict
@@ -89,6 +102,8 @@ class MapFit(NamedTuple):
     status: jax.Array
     noise_sigma: jax.Array
     spec: FitSpec
+    s2n: jax.Array | None = None
+    fisher: jax.Array | None = None
 
     @property
     def converged(self) -> jax.Array:
@@ -106,6 +121,16 @@ class MapFit(NamedTuple):
         if "e2" in p:
             return jnp.stack([jnp.broadcast_to(fixed[0], p["e2"].shape), p["e2"]], -1)
         raise ShapesValueError(f"this fit has no ellipticity site (sites: {self.spec.names})")
+
+    def covariance(self) -> jax.Array:
+        """``(n, k, k)`` Laplace covariance of the mode, the inverse of :attr:`hessian` (model parameters)."""
+        return jnp.linalg.inv(self.hessian)
+
+    def e_cov(self) -> jax.Array:
+        """``(n, 2, 2)`` (``free="e"``) or ``(n, 1, 1)`` (one component) block of :meth:`covariance` for the ellipticity site."""
+        idx = _site_index(self.spec, ELLIPTICITY_SITES)
+        cov = self.covariance()
+        return cov[:, idx[:, None], idx[None, :]]
 
     def status_names(self) -> list[str]:
         """Readable status per galaxy (``"CONVERGED"``, ``"ON_BOUNDARY"``, ...)."""
@@ -132,12 +157,29 @@ class MapFit(NamedTuple):
             "best_start": (("galaxy",), np.asarray(self.best_start)),
             "status": (("galaxy",), np.asarray(self.status)),
         }
+        if self.s2n is not None:
+            data["s2n"] = (("galaxy",), np.asarray(self.s2n))
+        if any(k in self.spec.names for k in ELLIPTICITY_SITES):
+            e = np.asarray(self.ellipticity())
+            data["e1"], data["e2"] = (("galaxy",), e[:, 0]), (("galaxy",), e[:, 1])
+            data["e_cov"] = (("galaxy", "e_param", "e_param_b"), np.asarray(self.e_cov()))
+        data["flags"] = (("galaxy",), np.asarray(self.status))
         coords = {"galaxy": np.arange(n), "param": names, "param_b": names}
         ds = xr.Dataset(data, coords=coords)
-        ds["status"].attrs["flag_values"] = [s.value for s in FitStatus]
-        ds["status"].attrs["flag_meanings"] = " ".join(s.name for s in FitStatus)
+        for k in ("status", "flags"):
+            ds[k].attrs["flag_values"] = [s.value for s in FitStatus]
+            ds[k].attrs["flag_meanings"] = " ".join(s.name for s in FitStatus)
         return ds
 
+
+
+def _site_index(spec: FitSpec, sites: tuple[str, ...]) -> np.ndarray:
+    """Positions in :attr:`FitSpec.flat_names` of the first of ``sites`` that was fitted."""
+    flat = spec.flat_names
+    for name in sites:
+        if name in spec.names:
+            return np.array([i for i, f in enumerate(flat) if f == name or f.startswith(name + "[")])
+    raise ShapesValueError(f"this fit has none of the sites {sites} (sites: {spec.names})")
 
 
 class GalaxyFit(NamedTuple):
@@ -153,3 +195,5 @@ class GalaxyFit(NamedTuple):
     n_iter: jax.Array
     best_start: jax.Array
     status: jax.Array
+    s2n: jax.Array | None = None
+    fisher: jax.Array | None = None

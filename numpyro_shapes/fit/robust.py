@@ -21,9 +21,10 @@ from jax.flatten_util import ravel_pytree
 from numpyro.optim import Minimize
 
 from .._autodiff import value_grad_hessian
-from .problem import _candidates, _flat_inverse, _problem
+from ..errors import ShapesValueError
+from .problem import _candidates, _flat_inverse, _problem, gaussian_observation
 from .results import ELLIPTICITY_SITES, FitStatus, GalaxyFit
-from .status import _status
+from .status import Information, _information, _status
 
 
 class RobustSettings(NamedTuple):
@@ -155,8 +156,28 @@ def _fit_pick(image, noise_sigma, ends: StartEnd, order, *, model, kwargs, opts:
             lp_edge = -jax.vmap(f)(x_edge)
             beaten = jnp.nanmax(jnp.where(jnp.isfinite(lp_edge), lp_edge, -jnp.inf)) > lps[w] + 1e-9
             status = jnp.where((status == FitStatus.CONVERGED) & beaten, FitStatus.ON_BOUNDARY, status).astype(jnp.int32)
+    info = _information_at(ends.flat[w], pb, image, noise_sigma, model, kwargs)
     return GalaxyFit(theta, ends.flat[w], lps[w], ends.grad_norm[w], ends.decrement[w], ends.hessian[w], ends.n_iter[w], order[w],
-                     status)
+                     status, info.s2n, info.fisher)
+
+
+def _information_at(theta_flat, pb, image, noise_sigma, model, kwargs) -> Information:
+    """S/N and Fisher information at the mode (:func:`~numpyro_shapes.fit.status._information`)
+    from the model's Gaussian observation site; NaN for any other observation."""
+    kw = dict(image=image, noise_sigma=noise_sigma, **kwargs)
+
+    def obs(tf):
+        return gaussian_observation(model, pb.unravel_t(tf), "image", **kw)
+
+    try:
+        o = obs(theta_flat)
+    except ShapesValueError:  # not a Normal site: no Gaussian information to report
+        k = theta_flat.shape[0]
+        return Information(jnp.full((), jnp.nan), jnp.full((k, k), jnp.nan))
+    lik_scale = 1.0 if o.trace["image"].get("scale") is None else o.trace["image"]["scale"]
+    weight = (lik_scale * o.weight / o.scale**2).ravel()
+    jac = jax.jacfwd(lambda tf: obs(tf).loc.ravel())(theta_flat)
+    return _information(jac, o.loc.ravel(), weight)
 
 
 #: (galaxy, start) pairs per group in the robust fit's BFGS stage: groups run one after another

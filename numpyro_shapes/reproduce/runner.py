@@ -14,6 +14,7 @@ import importlib
 import json
 import os
 import platform
+import tempfile
 import time
 from pathlib import Path
 from typing import Callable, NamedTuple, Sequence
@@ -128,6 +129,29 @@ def write_claims(claims: Sequence[Claim], md: Path, csv_path: Path, *, header: s
             w.writerow(list(c))
 
 
+def _writable_folders(out: Path, *folders: Path) -> None:
+    """Create ``folders`` (under the output folder ``out``) and check that files can be written
+    in ``out`` and in each, before any stage computes: a stage's numbers are only saved once
+    computed, so an unusable folder would otherwise fail minutes into the run.
+
+    Raises:
+        ShapesValueError: naming ``out`` (``--out``): a regular file in the path, no
+            permission, a read-only disk.
+    """
+    hint = "; choose another output folder (--out)"
+    try:
+        for d in folders:
+            d.mkdir(parents=True, exist_ok=True)
+    except OSError as err:
+        raise ShapesValueError(f"out: cannot create the output folder {str(out)!r} ({err.strerror or err}){hint}") from None
+    for d in (out, *folders):
+        try:
+            with tempfile.TemporaryFile(dir=d, prefix=".write-check-"):
+                pass
+        except OSError as err:
+            raise ShapesValueError(f"out: cannot write in the output folder {str(d)!r} ({err.strerror or err}){hint}") from None
+
+
 def run(out: str | os.PathLike = "reproduce_out", mode: str | Config = "quick", *, seed: int | None = None,
         stages: Sequence[str] | None = None, force: bool = False, show_progress: bool | None = None,
         log: Callable[..., None] | None = print) -> Report:
@@ -135,6 +159,7 @@ def run(out: str | os.PathLike = "reproduce_out", mode: str | Config = "quick", 
 
     Args:
         out: output folder (created); figures go to ``<out>/figures``, numbers to ``<out>/cache``.
+            It is checked (created, written to) before any stage runs.
         mode: ``"tiny"``, ``"quick"``, ``"full"`` or a :class:`Config`.
         seed: overrides the configuration's seed.
         stages: subset of :data:`STAGES` to run (default all, in order).
@@ -144,6 +169,11 @@ def run(out: str | os.PathLike = "reproduce_out", mode: str | Config = "quick", 
 
     Returns:
         Report: stage results and the paths written.
+
+    Raises:
+        ValueError: an unknown mode or stage.
+        ShapesValueError: ``out`` cannot be created or written to (a regular file in its
+            path, no permission, a read-only disk), before anything is computed.
     """
     import dataclasses
 
@@ -165,11 +195,7 @@ def run(out: str | os.PathLike = "reproduce_out", mode: str | Config = "quick", 
 
     out = Path(out)
     cache, figdir = out / "cache", out / "figures"
-    try:
-        cache.mkdir(parents=True, exist_ok=True)
-        figdir.mkdir(parents=True, exist_ok=True)
-    except OSError as err:  # a file in the path, no permission, a read-only disk
-        raise ShapesValueError(f"out: cannot create the output folder {str(out)!r} ({err.strerror or err})") from None
+    _writable_folders(out, cache, figdir)
 
     results = []
     for name in names:
