@@ -136,17 +136,23 @@ def test_reproduce_out_under_a_regular_file_exits_2_naming_out(tmp_path, monkeyp
     assert str(afile / "sub") in err and "(--out)" in err and "Traceback" not in err and err.count("\n") == 1
 
 
-@pytest.mark.skipif(not hasattr(os, "geteuid") or os.geteuid() == 0, reason="root writes in read-only folders")
 def test_reproduce_out_that_cannot_be_written_exits_2_before_any_stage(tmp_path, monkeypatch, capsys):
+    """A folder that refuses writes (read-only disk, no permission): the write check's own
+    temporary file is refused (faked here, so that the test runs as root too, which may write
+    in read-only folders), and the command exits 2 naming --out before any stage runs."""
+    import tempfile
+
     _no_stage(monkeypatch)
+    real = tempfile.TemporaryFile
+
+    def refused(*args, dir=None, **kwargs):
+        if dir is not None and pathlib.Path(dir).name == "cache":
+            raise PermissionError(13, "Permission denied")
+        return real(*args, dir=dir, **kwargs)
+
+    monkeypatch.setattr(tempfile, "TemporaryFile", refused)
     out = tmp_path / "ro"
-    for d in (out / "cache", out / "figures"):
-        d.mkdir(parents=True)
-        d.chmod(0o555)
-    try:
-        assert cli.main(["reproduce", "--tiny", "--out", str(out), "--no-progress", "--no-compile-cache"]) == 2
-    finally:
-        for d in (out / "cache", out / "figures"):
-            d.chmod(0o755)
+    assert cli.main(["reproduce", "--tiny", "--out", str(out), "--no-progress", "--no-compile-cache"]) == 2
     err = capsys.readouterr().err
     assert err.startswith("numpyro-shapes reproduce: error: out: cannot write in the output folder") and "(--out)" in err
+    assert "Permission denied" in err and str(out / "cache") in err
