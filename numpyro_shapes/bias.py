@@ -107,6 +107,12 @@ __all__ = [
 ]
 
 
+@jax.tree_util.register_static
+class ParamNames(tuple):
+    """Flattened parameter names, static in a pytree (no leaves): results holding them, such
+    as :class:`BiasTerms`, pass through ``jax.vmap`` and ``jax.jit``."""
+
+
 class BiasTerms(NamedTuple):
     """First-order bias terms at given parameters (flattened parameter order).
 
@@ -114,7 +120,7 @@ class BiasTerms(NamedTuple):
         first_order: ``(k,)`` Cox–Snell noise bias of the MLE, $b^{(1)}$.
         prior: ``(k,)`` prior-induced shift of the MAP, $F^{-1}\\nabla L_p$ (zero for a flat prior).
         fisher: ``(k, k)`` Fisher information $F$.
-        names: flattened parameter names.
+        names: flattened parameter names (:class:`ParamNames`: static, so the result vmaps).
     """
 
     first_order: jax.Array
@@ -665,7 +671,7 @@ def noise_bias(
     if method not in ("gaussian", "loglik"):
         raise ShapesValueError(f"method must be 'gaussian' or 'loglik', got {method!r}")
     (b, prior_shift, fisher), names = _evaluate("first", model, params, obs_site, method, model_kwargs)
-    return BiasTerms(b, prior_shift, fisher, names)
+    return BiasTerms(b, prior_shift, fisher, ParamNames(names))
 
 
 def second_order_bias(model: Callable, params: dict, *, obs_site: str = "image", **model_kwargs: Any) -> SecondOrderTerms:
@@ -804,14 +810,16 @@ def _check_order(order: int) -> None:
         raise ShapesValueError(f"order must be 1 or 2, got {order!r}")
 
 
-def _terms_of_order(order: int, model, params, **kwargs):
+def _terms_of_order(order: int, model, params, obs_site: str = "image", /, **kwargs):
     """Array-only terms (vmappable): :class:`BiasTerms` without names, :class:`SecondOrderTerms`
-    (one free parameter: the closed form) or :class:`MultivariateSecondOrder` (several)."""
+    (one free parameter: the closed form) or :class:`MultivariateSecondOrder` (several).
+    ``kwargs`` are the model's own, all of them (none is taken as an option of
+    :func:`noise_bias`: a model keyword named ``method`` or ``obs_site`` reaches the model)."""
     if order == 1:
-        return noise_bias(model, params, **kwargs)._replace(names=())
-    if sum(int(np.prod(jnp.shape(v))) for v in params.values()) == 1:
-        return second_order_bias(model, params, **kwargs)
-    return multivariate_second_order(model, params, **kwargs)
+        (b, prior_shift, fisher), _ = _evaluate("first", model, params, obs_site, "gaussian", kwargs)
+        return BiasTerms(b, prior_shift, fisher, ParamNames())
+    kind = "second" if sum(int(np.prod(jnp.shape(v))) for v in params.values()) == 1 else "second_mv"
+    return _evaluate(kind, model, params, obs_site, "gaussian", kwargs)[0]
 
 
 _TERM_RUNNERS: dict = {}
@@ -921,7 +929,7 @@ def _corrected(fit: MapFit, est: jax.Array, b: jax.Array, p: jax.Array, second=N
     """:class:`Corrected` with the estimates of non-converged (or non-finite) fits set to NaN."""
     valid = fit.converged & jnp.all(jnp.isfinite(est), axis=-1)
     est = jnp.where(valid[:, None], est, jnp.nan)
-    return Corrected(est, fit.flat, b, p, valid, fit.spec.flat_names, second)
+    return Corrected(est, fit.flat, b, p, valid, ParamNames(fit.spec.flat_names), second)
 
 
 def _first_order_at_mode(theta_flat, jac, hess, weight, log_prior):
@@ -930,7 +938,7 @@ def _first_order_at_mode(theta_flat, jac, hess, weight, log_prior):
     return b, jnp.linalg.solve(fisher, jax.grad(log_prior)(theta_flat))
 
 
-def fit_and_correct(model: Callable, images: jax.Array, *, noise_sigma: jax.Array, **kwargs: Any) -> tuple[MapFit, Corrected]:
+def fit_and_correct(model: Callable, images: jax.Array, *, noise_sigma: jax.Array | None = None, **kwargs: Any) -> tuple[MapFit, Corrected]:
     r"""``fit = fit_map(...)`` and ``correct(fit, order=1)`` in one pass over the catalogue.
 
     Same arguments and same results as the two calls (to rounding: the terms are computed in
@@ -946,7 +954,9 @@ def fit_and_correct(model: Callable, images: jax.Array, *, noise_sigma: jax.Arra
         model: as :func:`~numpyro_shapes.fit.fit_map`.
         images: as :func:`~numpyro_shapes.fit.fit_map`.
         noise_sigma: as :func:`~numpyro_shapes.fit.fit_map`.
-        **kwargs: :func:`~numpyro_shapes.fit.fit_map`'s options and the model's fixed arguments.
+        **kwargs: :func:`~numpyro_shapes.fit.fit_map`'s options (``mask=``, ``weight=``,
+            ``model_kwargs=``, ``data_arg=``, ``noise_arg=``, ``obs_site=``, ...) and the
+            model's fixed arguments.
 
     Returns:
         tuple: ``(MapFit, Corrected)``.
@@ -1037,7 +1047,7 @@ def global_bias(
         raise ShapesValueError(f"params must be a batch with one leading length for every site, got shapes {[jnp.shape(v) for v in params.values()]}")
     if order not in (1, 2):
         raise ShapesValueError(f"order must be 1 or 2, got {order!r}")
-    terms = jit(jax.vmap(lambda p: _terms_of_order(order, model, p, obs_site=obs_site, **model_kwargs)))(params)
+    terms = jit(jax.vmap(lambda p: _terms_of_order(order, model, p, obs_site, **model_kwargs)))(params)
     return _average(_bias_of_order(terms, order), weights)
 
 

@@ -13,9 +13,12 @@ Two samplers over the same NumPyro model that :func:`~numpyro_shapes.fit.fit_map
   (:math:`\hat k > 0.7`) for which the weights cannot be trusted.
 
 Both return ArviZ data with a ``galaxy`` dimension (:class:`arviz.InferenceData` on ArviZ
-0.2x, :class:`xarray.DataTree` on ArviZ 1.x): groups ``posterior``, ``sample_stats``,
-``diagnostics`` (per-galaxy :math:`\hat R`, ESS, :math:`\hat k`, flags) and ``map`` (the fit the
-sampler started from, :meth:`~numpyro_shapes.fit.MapFit.to_dataset`).
+0.2x, :class:`xarray.DataTree` on ArviZ 1.x): ArviZ's groups ``posterior``, ``sample_stats``,
+``log_likelihood`` (``image``: :math:`\log p(d_g\mid\theta)` per draw and galaxy, so
+``az.loo``/``az.waic`` treat galaxies as observations) and ``observed_data`` (the stamps), and
+two of the package's: ``diagnostics`` (per-galaxy :math:`\hat R`, ESS, :math:`\hat k`, flags) and
+``map`` (the MAP fit the sampler started from, :meth:`~numpyro_shapes.fit.MapFit.to_dataset`:
+``e1``, ``e2``, ``e_cov``, ``s2n``, ``flags``, ...).
 
 :func:`check_consistency` compares the two sides (the MAP against the best draw refined to the
 mode, the Laplace covariance against the posterior covariance, and with the truth of a
@@ -43,6 +46,7 @@ from ._autodiff import value_grad_hessian
 from ._xla import jit
 from .errors import ShapesShapeError, ShapesValueError, check_positive, require_x64
 from .fit import FitSpec, FitStatus, MapFit, _abstract_sites, _freeze, _Ref, default_threads, fit_map, map_chunks
+from .fit.api import _model_kwargs, prepare
 
 __all__ = [
     "METHODS",
@@ -101,17 +105,24 @@ def _flat_model(model, kwargs, image, noise_sigma) -> _Flat:
     return _Flat(names, shapes, {k: biject_to(supports[k]) for k in names}, supports, unravel, flat_names)
 
 
-def _log_density_fn(model, kwargs, flat: _Flat):
-    """``lp(t, image, sigma)``: log joint density at the flat *constrained* ``t`` (no Jacobian),
-    ``-inf`` outside the support of any latent site."""
+def _log_density_fn(model, kwargs, flat: _Flat, *, with_likelihood: bool = False):
+    r"""``lp(t, image, sigma)``: log joint density at the flat *constrained* ``t`` (no Jacobian),
+    ``-inf`` outside the support of any latent site. ``with_likelihood``: ``(lp, ll)`` with
+    ``ll`` the observed site's own log density $\log p(d\mid\theta)$ (with its
+    ``handlers.scale``), read from the same trace (no second evaluation of the model)."""
 
     def lp(t, image, sigma):
         theta = flat.unravel(t)
         inside = jnp.array(True)
         for k in flat.names:
             inside = inside & jnp.all(flat.supports[k](theta[k]))
-        v = log_density(model, (), dict(image=image, noise_sigma=sigma, **kwargs), theta)[0]
-        return jnp.where(inside & jnp.isfinite(v), v, -jnp.inf)
+        v, tr = log_density(model, (), dict(image=image, noise_sigma=sigma, **kwargs), theta)
+        v = jnp.where(inside & jnp.isfinite(v), v, -jnp.inf)
+        if not with_likelihood:
+            return v
+        site = tr["image"]
+        ll = jnp.sum(site["fn"].log_prob(site["value"])) * (1.0 if site.get("scale") is None else site["scale"])
+        return v, jnp.where(inside & jnp.isfinite(ll), ll, -jnp.inf)
 
     return lp
 
@@ -160,7 +171,7 @@ def _laplace_factor(h: jax.Array, fallback_sd: float = 1e-2) -> jax.Array:
 # --------------------------------------------------------------------------------------
 
 
-def _nuts_one(image, sigma, t_map, h_map, key, *, flat, lp_fn, gen, num_warmup, num_samples, num_chains, target_accept_prob, max_tree_depth, dense_mass, init_scale, forward_mode):
+def _nuts_one(image, sigma, t_map, h_map, key, *, flat, lp_fn, both_fn, gen, num_warmup, num_samples, num_chains, target_accept_prob, max_tree_depth, dense_mass, init_scale, forward_mode):
     init_kernel, sample_kernel = hmc(potential_fn_gen=gen, algo="NUTS")
     lfac = _laplace_factor(h_map)
     k_init, k_run = jax.random.split(key)
@@ -193,8 +204,9 @@ def _nuts_one(image, sigma, t_map, h_map, key, *, flat, lp_fn, gen, num_warmup, 
 
     u, div, nsteps, acc, energy, pe, step_size, warm_steps = jax.vmap(chain)(t0, jax.random.split(k_run, num_chains))
     t = jax.vmap(jax.vmap(lambda ui: _constrain(flat, ui)))(u)
-    lp = jax.vmap(jax.vmap(lambda ti: lp_fn(ti, image, sigma)))(t)
-    return dict(t=t, diverging=div, n_steps=nsteps, acceptance_rate=acc, energy=energy, lp=-pe, log_density=lp, step_size=step_size, warmup_n_steps=warm_steps)
+    lp, ll = jax.vmap(jax.vmap(lambda ti: both_fn(ti, image, sigma)))(t)
+    return dict(t=t, diverging=div, n_steps=nsteps, acceptance_rate=acc, energy=energy, lp=-pe, log_density=lp, step_size=step_size,
+                warmup_n_steps=warm_steps, log_likelihood=ll)
 
 
 def _student_t(key, loc, lfac, df, n):
@@ -213,11 +225,11 @@ def _student_t(key, loc, lfac, df, n):
     return x, logq
 
 
-def _laplace_is_one(image, sigma, t_map, h_map, key, *, lp_fn, num_draws, df, scale):
+def _laplace_is_one(image, sigma, t_map, h_map, key, *, both_fn, num_draws, df, scale):
     lfac = scale * _laplace_factor(h_map)
     t, logq = _student_t(key, t_map, lfac, df, num_draws)
-    lp = jax.vmap(lambda ti: lp_fn(ti, image, sigma))(t)
-    return dict(t=t, log_density=lp, log_proposal=logq, log_weight_raw=lp - logq)
+    lp, ll = jax.vmap(lambda ti: both_fn(ti, image, sigma))(t)
+    return dict(t=t, log_density=lp, log_proposal=logq, log_weight_raw=lp - logq, log_likelihood=ll)
 
 
 # --------------------------------------------------------------------------------------
@@ -380,7 +392,7 @@ def sample(
     model: Callable,
     images: jax.Array,
     *,
-    noise_sigma: jax.Array,
+    noise_sigma: jax.Array | None = None,
     method: str = "nuts",
     fit: MapFit | None = None,
     key: jax.Array | None = None,
@@ -399,7 +411,13 @@ def sample(
     k_max: float = 0.7,
     batch_size: int | None = None,
     fit_kwargs: dict | None = None,
-    **model_kwargs: Any,
+    mask: jax.Array | None = None,
+    weight: jax.Array | None = None,
+    data_arg: str = "image",
+    noise_arg: str | None = "noise_sigma",
+    obs_site: str = "image",
+    model_kwargs: dict | None = None,
+    **kwargs: Any,
 ) -> Any:
     r"""Posterior draws of ``model`` for one stamp or a batch, started from the MAP.
 
@@ -454,7 +472,18 @@ def sample(
         batch_size: galaxies per compiled chunk (default 32; a chunk holds ``batch_size × num_chains``
             NUTS chains, or ``batch_size × num_draws`` laplace-is draws).
         fit_kwargs: extra keyword arguments of the internal ``fit_map`` call.
-        **model_kwargs: fixed arguments of ``model`` (``flux=``, ``prior=``, ``free=``, ...).
+        mask: per-pixel or per-galaxy boolean masks, as in :func:`~numpyro_shapes.fit.fit_map`
+            (``images`` may also be a masked array or ``galsim.Image`` stamps): pixels that do
+            not count are left out of the posterior.
+        weight: inverse-variance weight maps instead of ``noise_sigma`` (0: a bad pixel).
+        data_arg: the model's keyword for its data, as in :func:`~numpyro_shapes.fit.fit_map`
+            (``docs/byo_model.md``).
+        noise_arg: its keyword for the pixel noise (``None``: it takes none).
+        obs_site: the name of its observed site.
+        model_kwargs: fixed keyword arguments of ``model``, kept apart from this function's
+            options (a model keyword named like one of them goes here).
+        **kwargs: more fixed arguments of ``model`` (``flux=``, ``prior=``, ``free=``, ...),
+            merged with ``model_kwargs``.
 
     Returns:
         ArviZ data (``InferenceData`` on ArviZ 0.2x, ``DataTree`` on
@@ -463,6 +492,7 @@ def sample(
             ``acceptance_rate``, ``energy``, ``lp`` (unconstrained, with the Jacobian),
             ``log_density`` (model parameters), ``step_size``; laplace-is - ``log_weight``
             (smoothed, normalised), ``log_weight_raw``, ``log_density``, ``log_proposal``),
+            ``log_likelihood`` (``image``, per draw and galaxy), ``observed_data`` (``image``),
             ``diagnostics`` (per galaxy - ``r_hat``, ``ess_bulk``, ``ess_tail``,
             ``n_divergent``, ``mixed``; or ``pareto_k``, ``ess_is``, ``reliable``; and
             ``map_status``), ``map`` (the starting fit) and, for NUTS,
@@ -485,17 +515,19 @@ def sample(
     if not 0.0 < float(target_accept_prob) < 1.0:
         raise ShapesValueError(f"target_accept_prob must be in (0, 1), got {target_accept_prob!r}")
     key = jax.random.PRNGKey(0) if key is None else key
+    model, images, noise_sigma, model_kwargs = prepare(model, images, noise_sigma, mask, weight, _model_kwargs(model_kwargs, kwargs),
+                                                       data_arg=data_arg, noise_arg=noise_arg, obs_site=obs_site)
 
     if fit is None:
         fk = dict(method="fast")
         fk.update(fit_kwargs or {})
         try:
-            fit = fit_map(model, images, noise_sigma=noise_sigma, **fk, **model_kwargs)
+            fit = fit_map(model, images, noise_sigma=noise_sigma, **fk, model_kwargs=model_kwargs)
         except ShapesValueError as err:
             if "method='fast'" not in str(err) or "method" in (fit_kwargs or {}):
                 raise
             fk["method"] = "robust"
-            fit = fit_map(model, images, noise_sigma=noise_sigma, **fk, **model_kwargs)
+            fit = fit_map(model, images, noise_sigma=noise_sigma, **fk, model_kwargs=model_kwargs)
     imgs = jnp.asarray(images, dtype=jnp.float64)
     imgs = imgs[None] if imgs.ndim == 2 else imgs
     n = imgs.shape[0]
@@ -520,7 +552,8 @@ def sample(
     # (_xla.serialise_lapack), so the threads' programs cannot deadlock the CPU runtime's pool.
     out = map_chunks(lambda *a: run(*a, key), (imgs, sig, fit.flat, fit.hessian, jnp.arange(n)), bs, threads=default_threads())
     out = {k: np.asarray(v) for k, v in out.items()}
-    return _assemble(method, flat, fit, out, r_hat_max=r_hat_max, ess_min=ess_min, k_max=k_max, num_chains=int(num_chains), model_kwargs=model_kwargs)
+    return _assemble(method, flat, fit, out, r_hat_max=r_hat_max, ess_min=ess_min, k_max=k_max, num_chains=int(num_chains), model_kwargs=model_kwargs,
+                     images=np.asarray(imgs))
 
 
 #: Compiled samplers by (method, model, arguments, settings); the oldest goes when
@@ -536,10 +569,11 @@ def _sampler(method: str, model, kwargs: dict, settings: dict, flat: _Flat):
     cache_key = (method, _Ref(model), _freeze(kwargs), _freeze(settings))
     if cache_key not in _RUNNERS:
         lp_fn = _log_density_fn(model, kwargs, flat)
+        both_fn = _log_density_fn(model, kwargs, flat, with_likelihood=True)
         if method == "nuts":
-            one = partial(_nuts_one, flat=flat, lp_fn=lp_fn, gen=_potential_gen(model, kwargs, flat), **settings)
+            one = partial(_nuts_one, flat=flat, lp_fn=lp_fn, both_fn=both_fn, gen=_potential_gen(model, kwargs, flat), **settings)
         else:
-            one = partial(_laplace_is_one, lp_fn=lp_fn, **settings)
+            one = partial(_laplace_is_one, both_fn=both_fn, **settings)
 
         def per_galaxy(image, sigma, t_map, h_map, index, key):
             return one(image, sigma, t_map, h_map, jax.random.fold_in(key, index))
@@ -550,7 +584,7 @@ def _sampler(method: str, model, kwargs: dict, settings: dict, flat: _Flat):
     return _RUNNERS[cache_key]
 
 
-def _assemble(method, flat, fit, out, *, r_hat_max, ess_min, k_max, num_chains, model_kwargs):
+def _assemble(method, flat, fit, out, *, r_hat_max, ess_min, k_max, num_chains, model_kwargs, images):
     import xarray as xr
 
     names = list(flat.flat_names)
@@ -560,6 +594,7 @@ def _assemble(method, flat, fit, out, *, r_hat_max, ess_min, k_max, num_chains, 
     gal = {"galaxy": np.arange(fit.flat.shape[0])}
     if method == "nuts":
         t = np.moveaxis(out["t"], 0, 2)  # (galaxy, chain, draw, k) -> (chain, draw, galaxy, k)
+        loglik = np.moveaxis(out["log_likelihood"], 0, 2)
         stats = {}
         for k in ("diverging", "n_steps", "acceptance_rate", "energy", "lp", "log_density"):
             stats[k] = (("chain", "draw", "galaxy"), np.moveaxis(out[k], 0, 2))
@@ -580,6 +615,7 @@ def _assemble(method, flat, fit, out, *, r_hat_max, ess_min, k_max, num_chains, 
         warm = None
         t = out["t"][None]  # (1, galaxy, draw, k)
         t = np.moveaxis(t, 1, 2)  # (chain=1, draw, galaxy, k)
+        loglik = out["log_likelihood"].T[None]
         lw, khat = _psis(out["log_weight_raw"])
         ess = 1.0 / np.sum(np.exp(2 * lw), axis=-1)
         stats = {
@@ -595,7 +631,13 @@ def _assemble(method, flat, fit, out, *, r_hat_max, ess_min, k_max, num_chains, 
     ss = xr.Dataset(stats, coords={"chain": post.chain, "draw": post.draw, **gal}, attrs=attrs)
     dg = xr.Dataset(diag, coords={**gal, "param": names}, attrs=attrs)
     dg["map_status"].attrs["flag_meanings"] = " ".join(s.name for s in FitStatus)
-    groups = {"posterior": post, "sample_stats": ss, "diagnostics": dg, "map": fit.to_dataset()}
+    # ArviZ's schema: the data in observed_data, log p(d_g | θ) per draw and galaxy in
+    # log_likelihood (galaxy as the observation dimension: az.loo / az.waic over galaxies)
+    ny, nx = images.shape[-2:]
+    obs = xr.Dataset({"image": (("galaxy", "y", "x"), images)}, coords={**gal, "y": np.arange(ny), "x": np.arange(nx)})
+    ll = xr.Dataset({"image": (("chain", "draw", "galaxy"), loglik)}, coords={"chain": post.chain, "draw": post.draw, **gal})
+    groups = {"posterior": post, "sample_stats": ss, "log_likelihood": ll, "observed_data": obs, "diagnostics": dg,
+              "map": fit.to_dataset()}
     if warm is not None:
         groups["warmup_sample_stats"] = xr.Dataset(warm, coords={"chain": post.chain, "draw": np.arange(warm["n_steps"][1].shape[1]), **gal})
     return to_arviz(groups)
@@ -944,7 +986,7 @@ def sbc(
     require_x64("posterior.sbc")
     if int(n_stamps) < bins:
         raise ShapesValueError(f"n_stamps must be >= bins ({bins}), got {n_stamps!r}")
-    sample_args = set(inspect.signature(sample).parameters) - {"model", "images", "noise_sigma"}
+    sample_args = set(inspect.signature(sample).parameters) - {"model", "images", "noise_sigma", "model_kwargs"}
     skw = {k: kwargs.pop(k) for k in list(kwargs) if k in sample_args}
     k_prior, k_post, k_rank = jax.random.split(key, 3)
 

@@ -28,7 +28,7 @@ OLD_NAMES = (
 ).split()
 
 #: The package's modules in import order: each imports (within the package) only earlier ones.
-ORDER = ("results", "moments", "problem", "status", "screen", "robust", "fast", "chunks", "runners", "api")
+ORDER = ("contract", "results", "moments", "problem", "status", "screen", "robust", "fast", "chunks", "runners", "api")
 
 
 def test_every_name_of_the_old_module_is_importable_from_the_package():
@@ -69,10 +69,10 @@ def test_fit_map_signature_is_unchanged():
         ("newton_steps", None), ("tol", 1e-16), ("boundary", 1e-3), ("edge_radii", (0.99, 0.995, 0.999)), ("batch_size", "auto"),
         ("key", None), ("nan_policy", "raise"), ("method", "robust"), ("iterations", None), ("exact_steps", 3), ("quick", "auto"),
         ("fallback", True), ("coarse_kwargs", "auto"), ("screen_gap", 5.0), ("model_kwargs", None),
-        ("kwargs", inspect.Parameter.empty),
+        ("data_arg", "image"), ("noise_arg", "noise_sigma"), ("obs_site", "image"), ("kwargs", inspect.Parameter.empty),
     ]
     assert [(p.name, p.default) for p in sig.parameters.values()] == expected
-    assert list(fit_mod.FitOptions._fields) == [n for n, _ in expected[5:-2]]
+    assert list(fit_mod.FitOptions._fields) == [n for n, _ in expected[5:-5]]
 
 
 def test_gaussian_observation_is_named_and_still_unpacks():

@@ -220,3 +220,97 @@ def test_bring_your_own_model_example_runs():
     assert np.all(np.isinf(np.asarray(fit.noise_sigma)[~out["mask"]]))
     assert np.all(np.isfinite(np.asarray(out["corrected"].estimate)))
     assert "posterior" in out["posterior"]
+
+
+# --------------------------------------------------------------------------------------
+# the plugin contract: the caller names the data, the noise and the observed site
+# --------------------------------------------------------------------------------------
+
+
+def _paper_galaxy(data, sigma, peak, method):
+    """The paper's galaxy written by hand (``method`` is a keyword of the model's own that
+    collides with a fit_map option; it picks nothing here but must reach the model)."""
+    import numpyro
+
+    from numpyro_shapes import UniformDisk
+
+    assert method == "mine"
+    e = numpyro.sample("e", UniformDisk())
+    mean = render.gaussian_image(e, 1.2, render.flux_from_peak(e, 1.2, peak), shape=(10, 10), quad_order=8, positive_flux=False)
+    return mean
+
+
+def users_galaxy(y=None, *, sigma, peak=1.0, method="mine"):
+    import numpyro
+
+    numpyro.sample("y", pixel_noise(_paper_galaxy(y, sigma, peak, method), sigma), obs=y)
+
+
+def canonical_galaxy(image=None, *, noise_sigma, peak=1.0, method="mine"):
+    import numpyro
+
+    numpyro.sample("image", pixel_noise(_paper_galaxy(image, noise_sigma, peak, method), noise_sigma), obs=image)
+
+
+def test_a_model_with_its_own_names_is_fitted_corrected_and_sampled(stamps):
+    """data_arg/noise_arg/obs_site: a model whose data is ``y``, noise ``sigma`` and observed site
+    ``"y"`` (and with a keyword ``method`` of its own, through model_kwargs=) gives, bit for bit,
+    the fit and the correction of the same model written with the package's names, with a mask;
+    posterior.sample takes the same names."""
+    from numpyro_shapes import posterior
+
+    img, sig = stamps
+    mask = np.ones(img.shape[1:], bool)
+    mask[0] = False
+    names = dict(data_arg="y", noise_arg="sigma", obs_site="y")
+    mine = fit_map(users_galaxy, img[:2], noise_sigma=sig, mask=mask, method="fast", model_kwargs={"method": "mine"}, **names)
+    ref = fit_map(canonical_galaxy, img[:2], noise_sigma=sig, mask=mask, method="fast", model_kwargs={"method": "mine"})
+    np.testing.assert_array_equal(mine.flat, ref.flat)
+    np.testing.assert_array_equal(mine.hessian, ref.hessian)
+    assert mine.status_names() == ["CONVERGED"] * 2
+    np.testing.assert_array_equal(bias.correct(mine).estimate, bias.correct(ref).estimate)
+    post = posterior.sample(users_galaxy, img[:1], noise_sigma=sig, mask=mask, method="laplace-is", num_draws=64,
+                            model_kwargs={"method": "mine"}, **names)
+    assert np.asarray(post["posterior"]["e"]).shape[-1] == 2
+
+
+def test_contract_names_are_checked():
+    import numpyro
+
+    def clash(y=None, *, noise_sigma):
+        numpyro.sample("image", pixel_noise(jnp.zeros((10, 10)), 1.0))  # a latent site named like the package's observation
+        numpyro.sample("y", pixel_noise(jnp.zeros((10, 10)), noise_sigma), obs=y)
+
+    with pytest.raises(ShapesValueError, match="has a site named 'image' besides its observed site 'y'"):
+        fit_map(clash, np.zeros((10, 10)), noise_sigma=1.0, data_arg="y", obs_site="y")
+    with pytest.raises(ShapesValueError, match="data_arg must be a Python identifier"):
+        fit_map(galaxy_model, np.zeros((10, 10)), noise_sigma=1.0, data_arg="not a name")
+    with pytest.raises(ShapesValueError, match="noise_arg=None"):
+        fit_map(galaxy_model, np.zeros((10, 10)), noise_sigma=1.0, noise_arg=None)
+
+
+def test_noise_bias_results_vmap():
+    """BiasTerms carries its parameter names as static pytree data: vmap over noise_bias gives
+    every galaxy's terms, equal to the one-galaxy call."""
+    es = jnp.array([[0.1, 0.0], [0.3, 0.1]])
+    terms = jax.vmap(lambda e: bias.noise_bias(galaxy_model, {"e": e}, noise_sigma=0.1, peak=1.0))(es)
+    one = bias.noise_bias(galaxy_model, {"e": es[1]}, noise_sigma=0.1, peak=1.0)
+    assert terms.first_order.shape == (2, 2) and tuple(terms.names) == ("e[0]", "e[1]") == tuple(one.names)
+    np.testing.assert_allclose(terms.first_order[1], one.first_order, rtol=1e-12, atol=1e-15)
+
+
+def test_the_readmes_whole_path_runs(capsys):
+    """The README's first code block (stamps -> fit_map -> corrected e with covariance -> shear
+    with m) runs as printed, and its m is consistent with zero at its own error."""
+    import pathlib
+    import re
+
+    readme = (pathlib.Path(__file__).resolve().parents[1] / "README.md").read_text()
+    section = readme.split("## The whole path", 1)[1]
+    code = re.search(r"```python\n(.*?)```", section, re.S).group(1)
+    scope: dict = {}
+    exec(compile(code, "README.md", "exec"), scope)
+    out = capsys.readouterr().out
+    assert "m = " in out and "CONVERGED" in out
+    m, err = float(scope["bias"].m[0, 0]), float(scope["bias"].m_err[0, 0])
+    assert np.isfinite(err) and err > 0 and abs(m) < 4 * err

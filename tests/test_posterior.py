@@ -75,6 +75,22 @@ def test_linear_gaussian_posterior_matches_closed_form(linear_data, method, opti
         assert np.all(np.abs(var_ratio - 1) < 4 * np.sqrt(2 / ess[g])), (method, g, var_ratio)
     flag = idata["diagnostics"]["mixed" if method == "nuts" else "reliable"].values
     assert flag.all()
+    # ArviZ's schema: observed_data holds the stamps; log_likelihood is log p(y_g | theta) per draw
+    # (closed form here: a Gaussian in A theta), with galaxy as the observation dimension
+    np.testing.assert_array_equal(idata["observed_data"]["image"].values, y)
+    th = np.stack([idata["posterior"]["theta"].values[0, :5, g] for g in range(3)], 1)  # (5 draws, galaxy, 2)
+    r = y.reshape(1, 3, -1) - th @ A.T
+    exact_ll = -0.5 * np.sum(r**2, -1) / sigma**2 - 16 * np.log(np.sqrt(2 * np.pi) * sigma)
+    np.testing.assert_allclose(idata["log_likelihood"]["image"].values[0, :5], exact_ll, rtol=1e-12)
+    if method == "nuts":
+        import warnings
+
+        import arviz as az
+
+        with warnings.catch_warnings():  # three observations: Pareto k is large, the call is what is checked
+            warnings.simplefilter("ignore")
+            elpd = az.loo(idata)
+        assert np.isfinite(float(getattr(elpd, "elpd_loo", getattr(elpd, "elpd", np.nan))))
     # the Laplace approximation is exact here: both checks pass
     fit = ns.fit_map(linear_model, y, noise_sigma=sigma, method="fast")
     np.testing.assert_allclose(np.asarray(fit.flat), [exact_linear_posterior(y[g], sigma)[0] for g in range(3)], atol=1e-9)
@@ -267,7 +283,7 @@ def test_datatree_output_for_arviz_1(monkeypatch, linear_data):
     monkeypatch.delattr(az, "psislw", raising=False)  # gone from ArviZ 1.x's top level: the fallback runs
     y, sigma = linear_data
     dt = posterior.sample(linear_model, y, noise_sigma=sigma, method="laplace-is", num_draws=500)
-    assert isinstance(dt, xr.DataTree) and set(dt.children) == {"posterior", "sample_stats", "diagnostics", "map"}  # laplace-is: no warmup group
+    assert isinstance(dt, xr.DataTree) and set(dt.children) == {"posterior", "sample_stats", "log_likelihood", "observed_data", "diagnostics", "map"}  # laplace-is: no warmup group
     t, lw, names = posterior.draws(dt)
     assert t.shape == (3, 500, 2) and names == ["theta[0]", "theta[1]"]
     assert posterior.posterior_mean(dt).shape == (3, 2)

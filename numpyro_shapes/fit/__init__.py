@@ -29,6 +29,8 @@ Every galaxy gets a :class:`FitStatus`; a failing galaxy never stops the batch.
 
 The package, one idea per module (imports flow down this list, never up):
 
+* ``contract``: :func:`canonical_model`, a model with the caller's names for its data, noise
+  and observed site, seen under the package's;
 * ``results``: :class:`FitStatus`, :class:`FitSpec`, :class:`MapFit`;
 * ``moments``: :func:`image_moments`, :func:`adaptive_moments` (the starting values);
 * ``problem``: one galaxy as an optimisation problem (latent sites, objective, candidate
@@ -42,8 +44,9 @@ The package, one idea per module (imports flow down this list, never up):
 * ``api``: :func:`fit_map`.
 """
 
-from . import api, chunks, fast, moments, problem, results, robust, runners, screen, status  # noqa: F401 (the modules, by name)
+from . import api, chunks, contract, fast, moments, problem, results, robust, runners, screen, status  # noqa: F401 (the modules, by name)
 from .api import fit_map
+from .contract import canonical_model
 from .chunks import MIN_CHUNK, auto_batch_size, chunk_size, default_threads, map_chunks
 from .moments import Moments, adaptive_moments, image_moments, moments_ellipticity
 from .problem import GaussianObservation, gaussian_observation

@@ -13,6 +13,7 @@ import numpy as np
 
 from ..errors import ShapesShapeError, ShapesValueError, check_image, check_integer, check_noise_sigma, require_x64
 from ..inputs import as_stamps
+from .contract import canonical_model
 from .chunks import _FALLBACK_CHUNK, _REFIT_CHUNK, _run_chunks, _set_rows, auto_batch_size
 from .fast import FastFit, FastSettings
 from .problem import _spec_of
@@ -49,13 +50,18 @@ def fit_map(
     coarse_kwargs: dict | str | None = "auto",
     screen_gap: float | None = 5.0,
     model_kwargs: dict | None = None,
+    data_arg: str = "image",
+    noise_arg: str | None = "noise_sigma",
+    obs_site: str = "image",
     **kwargs: Any,
 ) -> MapFit:
     r"""Mode of the posterior (or likelihood) of ``model`` for one stamp or a batch.
 
     Args:
-        model: a NumPyro model taking ``image`` and ``noise_sigma`` keywords with an observed
-            site ``image`` (e.g. :func:`~numpyro_shapes.models.galaxy_model`).
+        model: a NumPyro model taking the data and the pixel noise as keywords (``data_arg``,
+            ``noise_arg``) with an observed site ``obs_site`` (by default ``image``,
+            ``noise_sigma`` and ``"image"``, as :func:`~numpyro_shapes.models.galaxy_model`;
+            ``docs/byo_model.md``).
         images: ``(ny, nx)`` or ``(n, ny, nx)`` array, a ``numpy.ma.MaskedArray`` (masked
             pixels do not count), a ``galsim.Image`` or a list of them (their pixel scale is
             passed to the model as ``pixel_scale``; :func:`~numpyro_shapes.inputs.as_stamps`).
@@ -133,6 +139,14 @@ def fit_map(
         model_kwargs: fixed keyword arguments of ``model`` (``flux=``, ``prior=``, ``free=``,
             ...), kept apart from the fitter's own options: a model keyword that is also an
             option of :func:`fit_map` (``mask``, ``key``, ``method``, ``tol``, ...) goes here.
+        data_arg: the model's keyword for the stamp (default ``"image"``).
+        noise_arg: the model's keyword for the pixel noise (default ``"noise_sigma"``), or
+            ``None`` for a model that takes none (then no ``noise_sigma``, ``weight`` or
+            ``mask`` is given: the noise is the model's own).
+        obs_site: the name of the model's observed site (default ``"image"``). The fit's
+            :attr:`~MapFit.spec` holds the model seen under the package's names
+            (:func:`~numpyro_shapes.fit.contract.canonical_model`), so ``correct(fit)``
+            and the posterior samplers use the same.
         **kwargs: more fixed keyword arguments of ``model`` (merged with ``model_kwargs``; a
             name in both is an error).
 
@@ -144,11 +158,7 @@ def fit_map(
         ShapesValueError / ShapesShapeError: bad images or ``noise_sigma``.
     """
     args = dict(locals())
-    model, images, noise_sigma, mask, weight, given, extra = (
-        args.pop(k) for k in ("model", "images", "noise_sigma", "mask", "weight", "model_kwargs", "kwargs"))
-    model_kwargs = _model_kwargs(given, extra)
-    images, noise_sigma, model_kwargs = _inputs(model, images, noise_sigma, mask, weight, model_kwargs)
-    return _fit_map(None, model, images, noise_sigma, model_kwargs, FitOptions(**args)).fit
+    return _fit_with(None, args.pop("model"), args.pop("images"), **args.pop("kwargs"), **args).fit
 
 
 def _model_kwargs(given: dict | None, extra: dict) -> dict:
@@ -159,6 +169,24 @@ def _model_kwargs(given: dict | None, extra: dict) -> dict:
     if both:
         raise ShapesValueError(f"model argument(s) {both} given both in model_kwargs= and as keywords; give each once")
     return {**(given or {}), **extra}
+
+
+def prepare(model: Callable, images: Any, noise_sigma: Any, mask: Any, weight: Any, model_kwargs: dict, *,
+            data_arg: str = "image", noise_arg: str | None = "noise_sigma", obs_site: str = "image") -> tuple[Callable, Any, Any, dict]:
+    """A model and its data as every entry point takes them (:func:`fit_map`, ``posterior.sample``):
+    the model under the package's names (:func:`~numpyro_shapes.fit.contract.canonical_model`),
+    the stamps as pixel values and one noise map (:func:`~numpyro_shapes.inputs.as_stamps`) and
+    the model's keywords, with a ``galsim.Image``'s pixel scale as ``pixel_scale``.
+
+    Returns:
+        ``(model, images, noise_sigma, model_kwargs)``.
+    """
+    if noise_arg is None:
+        if noise_sigma is not None or weight is not None or mask is not None:
+            raise ShapesValueError("noise_arg=None (a model without a noise argument) takes no noise_sigma, weight or mask")
+        noise_sigma = 1.0  # a placeholder the model never sees
+    images, noise_sigma, model_kwargs = _inputs(model, images, noise_sigma, mask, weight, model_kwargs)
+    return canonical_model(model, data_arg=data_arg, noise_arg=noise_arg, obs_site=obs_site), images, noise_sigma, model_kwargs
 
 
 def _inputs(model: Callable, images: Any, noise_sigma: Any, mask: Any, weight: Any, model_kwargs: dict) -> tuple[Any, Any, dict]:
@@ -229,8 +257,8 @@ def _fit_with(at_mode, model, images, **kwargs) -> FitRun:
     a = dict(bound.arguments)
     model, images, noise_sigma, mask, weight, given, extra = (
         a.pop(k) for k in ("model", "images", "noise_sigma", "mask", "weight", "model_kwargs", "kwargs"))
-    model_kwargs = _model_kwargs(given, extra)
-    images, noise_sigma, model_kwargs = _inputs(model, images, noise_sigma, mask, weight, model_kwargs)
+    names = {k: a.pop(k) for k in ("data_arg", "noise_arg", "obs_site")}
+    model, images, noise_sigma, model_kwargs = prepare(model, images, noise_sigma, mask, weight, _model_kwargs(given, extra), **names)
     return _fit_map(at_mode, model, images, noise_sigma, model_kwargs, FitOptions(**a))
 
 
