@@ -26,7 +26,7 @@ def main(n: int = 16, snr: float = 20.0) -> dict:
     for name, res in (("MLE", mle), ("MAP", map_)):
         ok = res.converged
         e = res.params["e"][ok]
-        print(f"{name}: {res.status_counts()}  mean e over converged = {jnp.mean(e, 0)}")
+        print(f"{name}: {res.status_counts()}  mean e over converged = {jnp.mean(e, 0)}  (truth {e_true})")
     return {"mle": mle, "map": map_, "truth": e_true}
 
 

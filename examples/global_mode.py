@@ -6,7 +6,7 @@ grid of ellipticities and refits the galaxies where the grid shows a competing b
 (``docs/api/fit.md#the-global-mode-screen-screen_gap``). This example fits the same stamps with
 and without the screen and prints the galaxies whose answer changed.
 
-Run: python examples/global_mode.py [n]
+Run: python examples/global_mode.py [n]   (default 3000 stamps; 10000 holds the issue's stamp 8174)
 """
 
 import sys
@@ -21,7 +21,7 @@ import numpy as np
 import numpyro_shapes as ns
 
 
-def main(n: int = 10000, extra_rows: tuple = ()) -> dict:
+def main(n: int = 3000, extra_rows: tuple = ()) -> dict:
     """Fit ``n`` paper stamps (e = (0.3, 0), S/N 10, MLE) with and without the screen; with
     ``extra_rows``, only those rows of the 10^4-stamp simulation (the issue's stamp 8174 is one)."""
     key = jax.random.split(jax.random.PRNGKey(202), 3)[1]
@@ -30,9 +30,9 @@ def main(n: int = 10000, extra_rows: tuple = ()) -> dict:
     images = np.asarray(st.image)[rows]
     kw = dict(noise_sigma=float(st.noise_sigma), peak=1.0, method="fast")
     screened = ns.fit_map(ns.galaxy_model, images, **kw)
-    plain = ns.fit_map(ns.galaxy_model, images, screen_gap=None, **kw)
+    plain = ns.fit_map(ns.galaxy_model, images, screen_gap=None, quick=None, **kw)  # one pass: one program less to compile
     changed = np.flatnonzero(np.abs(np.asarray(screened.log_density) - np.asarray(plain.log_density)) > 1e-6)
-    print(f"{len(rows)} stamps at S/N 10: {len(changed)} answers changed by the screen, "
+    print(f"{len(rows)} stamps at S/N 10 (truth e = (0.3, 0)): {len(changed)} answers changed by the screen, "
           f"{int(np.sum(np.asarray(screened.status) == ns.FitStatus.MULTIMODAL))} flagged MULTIMODAL")
     for i in changed:
         print(f"  stamp {rows[i]}: e = {np.round(np.asarray(plain.params['e'][i]), 4)} (log density "
@@ -42,4 +42,4 @@ def main(n: int = 10000, extra_rows: tuple = ()) -> dict:
 
 
 if __name__ == "__main__":
-    main(int(sys.argv[1]) if len(sys.argv) > 1 else 10000)
+    main(int(sys.argv[1]) if len(sys.argv) > 1 else 3000)

@@ -36,6 +36,8 @@ def main(n: int = 4, snr: float = 15.0, seed: int = 0, num_samples: int = 300) -
     check = posterior.check_consistency(nuts, ns.galaxy_model, st.image, fit=fit, truth=np.asarray(e), **kw)
     print(nuts["diagnostics"][["r_hat", "ess_bulk", "mixed"]].to_dataframe().unstack().round(3))
     print(lis["diagnostics"][["pareto_k", "ess_is", "reliable"]].to_dataframe().round(3))
+    print("truth:\n", np.asarray(e).round(4))
+    print("MAP:\n", np.asarray(fit.params["e"]).round(4))
     print("posterior mean (NUTS):\n", posterior.posterior_mean(nuts).round(4))
     print("posterior mean (laplace-is):\n", posterior.posterior_mean(lis).round(4))
     print(check.table[["check", "value", "threshold", "passed"]].to_string(index=False))

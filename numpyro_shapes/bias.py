@@ -77,6 +77,7 @@ from .distributions import UniformDisk
 from .expansion import SPAN_ORDER, expected_mode_series, n_distinct_multi_indices
 from .errors import ShapesValueError, check_integer, check_positive, require_x64
 from .fit import MapFit, _fit_with, _freeze, _Ref, _split_distributions, fit_map, gaussian_observation, map_chunks
+from .fit.api import _model_kwargs
 from .models import FREE_CHOICES
 from .render import gaussian_continuum
 
@@ -648,7 +649,8 @@ def noise_bias(
     *,
     obs_site: str = "image",
     method: str = "gaussian",
-    **model_kwargs: Any,
+    model_kwargs: dict | None = None,
+    **kwargs: Any,
 ) -> BiasTerms:
     """First-order noise bias (and prior shift) of the mode of ``model`` at ``params``.
 
@@ -660,7 +662,9 @@ def noise_bias(
         obs_site: name of the observation site.
         method: ``"gaussian"`` (closed form from the mean) or ``"loglik"`` (Cox–Snell tensors
             from the model's log likelihood); they agree to rounding.
-        **model_kwargs: the model's keyword arguments (``noise_sigma=``, ``flux=``, ``prior=``...;
+        model_kwargs: the model's keyword arguments as a dict, kept apart from this function's
+            options (a model keyword named ``method`` or ``obs_site`` goes here).
+        **kwargs: the model's keyword arguments (``noise_sigma=``, ``flux=``, ``prior=``...;
             ``image`` is ignored). Array arguments and ``noise_sigma`` are traced; the others
             are compiled in (a compiled evaluator is cached per model and argument values).
 
@@ -670,11 +674,12 @@ def noise_bias(
     require_x64("noise_bias")
     if method not in ("gaussian", "loglik"):
         raise ShapesValueError(f"method must be 'gaussian' or 'loglik', got {method!r}")
-    (b, prior_shift, fisher), names = _evaluate("first", model, params, obs_site, method, model_kwargs)
+    (b, prior_shift, fisher), names = _evaluate("first", model, params, obs_site, method, _model_kwargs(model_kwargs, kwargs))
     return BiasTerms(b, prior_shift, fisher, ParamNames(names))
 
 
-def second_order_bias(model: Callable, params: dict, *, obs_site: str = "image", **model_kwargs: Any) -> SecondOrderTerms:
+def second_order_bias(model: Callable, params: dict, *, obs_site: str = "image", model_kwargs: dict | None = None,
+                      **kwargs: Any) -> SecondOrderTerms:
     r"""First- and second-order bias terms of the mode of a one-parameter ``model`` at ``params``.
 
     The observation site's mean is differentiated to 4th order (Taylor mode, float64) and the
@@ -686,7 +691,8 @@ def second_order_bias(model: Callable, params: dict, *, obs_site: str = "image",
         model: the NumPyro model.
         params: ``{name: value}`` for its single latent site.
         obs_site: name of the observation site.
-        **model_kwargs: the model's keyword arguments (as in :func:`noise_bias`).
+        model_kwargs: the model's keyword arguments as a dict (as in :func:`noise_bias`).
+        **kwargs: more of them, merged.
 
     Returns:
         :class:`SecondOrderTerms`.
@@ -697,11 +703,12 @@ def second_order_bias(model: Callable, params: dict, *, obs_site: str = "image",
         ShapesPrecisionError: x64 is off.
     """
     require_x64("second_order_bias")
-    terms, _ = _evaluate("second", model, params, obs_site, "gaussian", model_kwargs)
+    terms, _ = _evaluate("second", model, params, obs_site, "gaussian", _model_kwargs(model_kwargs, kwargs))
     return terms
 
 
-def multivariate_second_order(model: Callable, params: dict, *, obs_site: str = "image", **model_kwargs: Any) -> MultivariateSecondOrder:
+def multivariate_second_order(model: Callable, params: dict, *, obs_site: str = "image", model_kwargs: dict | None = None,
+                              **kwargs: Any) -> MultivariateSecondOrder:
     r"""Bias terms of the mode through $O(\nu^{-4})$ for a model with any number of free parameters.
 
     Beyond the paper (whose second order is one-dimensional): the intrinsic second-order bias
@@ -720,7 +727,8 @@ def multivariate_second_order(model: Callable, params: dict, *, obs_site: str = 
         model: a NumPyro model with a Gaussian observation site ``obs_site``.
         params: ``{name: value}`` for every latent site (one galaxy).
         obs_site: name of the observation site.
-        **model_kwargs: the model's keyword arguments (as in :func:`noise_bias`).
+        model_kwargs: the model's keyword arguments as a dict (as in :func:`noise_bias`).
+        **kwargs: more of them, merged.
 
     Returns:
         :class:`MultivariateSecondOrder` in the flattened order of ``sorted(params)``.
@@ -730,7 +738,7 @@ def multivariate_second_order(model: Callable, params: dict, *, obs_site: str = 
         ShapesPrecisionError: x64 is off.
     """
     require_x64("multivariate_second_order")
-    terms, _ = _evaluate("second_mv", model, params, obs_site, "gaussian", model_kwargs)
+    terms, _ = _evaluate("second_mv", model, params, obs_site, "gaussian", _model_kwargs(model_kwargs, kwargs))
     return terms
 
 
@@ -794,6 +802,12 @@ class Corrected(NamedTuple):
         second: order 2 only: the ``(n,)``-batched terms at the estimates,
             :class:`SecondOrderTerms` (one free parameter) or :class:`MultivariateSecondOrder`
             (several); ``None`` for order 1.
+        cov: ``(n, k, k)`` the estimate's covariance to leading order, $F^{-1}$ at the mode
+            (the inverse of the likelihood's Fisher information, :attr:`MapFit.fisher`; NaN
+            where not valid). The corrected MAP is the MLE to first order (its prior term
+            $F^{-1}\nabla L_p$ is removed), so its sampling covariance is the Cramér–Rao bound,
+            not the posterior's $H^{-1}$; the correction itself changes it at relative
+            $O(\nu^{-2})$ (``docs/derivations.md``).
     """
 
     estimate: jax.Array
@@ -803,6 +817,7 @@ class Corrected(NamedTuple):
     valid: jax.Array
     names: tuple
     second: SecondOrderTerms | None = None
+    cov: jax.Array | None = None
 
 
 def _check_order(order: int) -> None:
@@ -929,7 +944,21 @@ def _corrected(fit: MapFit, est: jax.Array, b: jax.Array, p: jax.Array, second=N
     """:class:`Corrected` with the estimates of non-converged (or non-finite) fits set to NaN."""
     valid = fit.converged & jnp.all(jnp.isfinite(est), axis=-1)
     est = jnp.where(valid[:, None], est, jnp.nan)
-    return Corrected(est, fit.flat, b, p, valid, ParamNames(fit.spec.flat_names), second)
+    cov = None
+    if fit.fisher is not None:
+        fisher = np.asarray(fit.fisher)
+        ok = np.asarray(valid) & np.all(np.isfinite(fisher), axis=(1, 2))
+        inv = np.full(fisher.shape, np.nan)
+        try:
+            inv[ok] = np.linalg.inv(fisher[ok])
+        except np.linalg.LinAlgError:  # some information singular: those rows get no covariance
+            for i in np.flatnonzero(ok):
+                try:
+                    inv[i] = np.linalg.inv(fisher[i])
+                except np.linalg.LinAlgError:
+                    pass
+        cov = jnp.asarray(inv)
+    return Corrected(est, fit.flat, b, p, valid, ParamNames(fit.spec.flat_names), second, cov)
 
 
 def _first_order_at_mode(theta_flat, jac, hess, weight, log_prior):

@@ -44,7 +44,8 @@ def test_a_stack_of_masks_beside_one_stamp_is_refused_not_summed(stamps):
 
 def test_per_galaxy_masks_change_only_their_own_galaxy(stamps):
     """(n, ny, nx) masks: galaxy 1's log density is, bit for bit, that galaxy's alone with its
-    mask; its fit equals its fit alone; the unmasked galaxies' fits are unchanged."""
+    mask; its fit does not depend on the other galaxies' masks; the unmasked galaxies' fits are
+    unchanged."""
     img, sig = stamps
     masks = np.ones(img.shape, bool)
     masks[1, 2:5, 3:7] = False
@@ -56,10 +57,16 @@ def test_per_galaxy_masks_change_only_their_own_galaxy(stamps):
         alone = log_density(galaxy_model, (), dict(image=img[i], noise_sigma=sig, mask=masks[i], peak=1.0), {"e": E_REF})[0]
         assert float(own) == float(alone), i
     batch = _fit(img, noise_sigma=sig, mask=masks)
-    alone = _fit(img[1], noise_sigma=sig, mask=masks[1])
-    np.testing.assert_allclose(batch.flat[1], alone.flat[0], rtol=0, atol=1e-12)
-    plain = _fit(np.delete(img, 1, axis=0), noise_sigma=sig)
-    np.testing.assert_allclose(np.delete(np.asarray(batch.flat), 1, axis=0), plain.flat, rtol=0, atol=1e-12)
+    # galaxy 1's fit does not depend on the other rows: every galaxy with galaxy 1's mask (the
+    # same compiled program) gives galaxy 1 the same bits
+    same = _fit(img, noise_sigma=sig, mask=np.broadcast_to(masks[1], img.shape))
+    np.testing.assert_array_equal(batch.flat[1], same.flat[1])
+    np.testing.assert_array_equal(batch.log_density[1], same.log_density[1])
+    # and the unmasked galaxies are fitted as without any mask (another program: to rounding)
+    plain = _fit(img, noise_sigma=sig)
+    np.testing.assert_allclose(np.delete(np.asarray(batch.flat), 1, axis=0), np.delete(np.asarray(plain.flat), 1, axis=0),
+                               rtol=0, atol=1e-12)
+    assert not np.allclose(batch.flat[1], plain.flat[1], rtol=0, atol=1e-6)  # the mask (and the cosmic ray) mattered
     assert batch.status_names() == ["CONVERGED"] * 4
     assert np.all(np.isinf(np.asarray(batch.noise_sigma)[1][~masks[1]]))
 
@@ -84,7 +91,7 @@ def test_masked_array_and_weight_map_are_the_explicit_mask(stamps):
 
 def test_zero_weight_pixels_are_the_stamp_without_them(stamps):
     """A frame of zero-weight pixels (NaN values) around each stamp gives the fit, the log
-    density and the first- and second-order bias of the stamp with the frame cut away."""
+    density and the first- and second-order bias terms of the stamp with the frame cut away."""
     img, sig = stamps
     framed = np.pad(img[:2], ((0, 0), (1, 1), (1, 1)), constant_values=np.nan)
     weight = np.zeros(framed.shape)
@@ -93,10 +100,10 @@ def test_zero_weight_pixels_are_the_stamp_without_them(stamps):
     b = _fit(framed, weight=weight)
     np.testing.assert_allclose(b.flat, a.flat, rtol=0, atol=1e-13)
     np.testing.assert_allclose(b.log_density, a.log_density, rtol=1e-13)
-    for order in (1, 2):
-        ca, cb = bias.correct(a, order=order), bias.correct(b, order=order)
-        np.testing.assert_allclose(cb.noise, ca.noise, rtol=0, atol=1e-14)
-        np.testing.assert_allclose(cb.estimate, ca.estimate, rtol=0, atol=1e-13)
+    # order 2: its estimate holds every term (b1, prior, b2, b1[b1]); its noise is b1
+    ca, cb = bias.correct(a, order=2), bias.correct(b, order=2)
+    np.testing.assert_allclose(cb.noise, ca.noise, rtol=0, atol=1e-14)
+    np.testing.assert_allclose(cb.estimate, ca.estimate, rtol=0, atol=1e-13)
 
 
 def test_galsim_images_bring_their_pixel_scale():
@@ -268,7 +275,12 @@ def test_a_model_with_its_own_names_is_fitted_corrected_and_sampled(stamps):
     np.testing.assert_array_equal(mine.flat, ref.flat)
     np.testing.assert_array_equal(mine.hessian, ref.hessian)
     assert mine.status_names() == ["CONVERGED"] * 2
-    np.testing.assert_array_equal(bias.correct(mine).estimate, bias.correct(ref).estimate)
+    cor = bias.correct(mine)
+    np.testing.assert_array_equal(cor.estimate, bias.correct(ref).estimate)
+    # noise_bias keeps the model's keywords apart too (``method`` is also one of its options)
+    direct = bias.noise_bias(users_galaxy, {"e": mine.params["e"][0]}, obs_site="y",
+                             model_kwargs={"method": "mine", "sigma": mine.noise_sigma[0]})
+    np.testing.assert_allclose(direct.first_order, cor.noise[0], rtol=1e-10, atol=1e-14)
     post = posterior.sample(users_galaxy, img[:1], noise_sigma=sig, mask=mask, method="laplace-is", num_draws=64,
                             model_kwargs={"method": "mine"}, **names)
     assert np.asarray(post["posterior"]["e"]).shape[-1] == 2
@@ -314,3 +326,23 @@ def test_the_readmes_whole_path_runs(capsys):
     assert "m = " in out and "CONVERGED" in out
     m, err = float(scope["bias"].m[0, 0]), float(scope["bias"].m_err[0, 0])
     assert np.isfinite(err) and err > 0 and abs(m) < 4 * err
+
+
+@pytest.mark.parametrize("prior", [None, 0.3], ids=["mle", "map"])
+def test_corrected_covariance_is_the_scatter_of_corrected_estimates(prior):
+    """Corrected.cov = F^{-1} (docs/derivations.md): over 1024 noise realisations of one galaxy
+    at S/N 20, the sample variance of each corrected component equals the mean F^{-1} within
+    4 standard errors of the sample variance (se = s^2 sqrt(2 / (n - 1)))."""
+    from numpyro_shapes import EllipticityPrior
+
+    n = 1024
+    st = sims.noisy_stamps(jax.random.PRNGKey(31), jnp.tile(E_REF, (n, 1)), snr=SNR)
+    kw = {} if prior is None else dict(prior=EllipticityPrior(prior))
+    cor = bias.correct(_fit(st.image, noise_sigma=st.noise_sigma, **kw))
+    ok = np.asarray(cor.valid)
+    assert ok.sum() >= n - 2
+    est, cov = np.asarray(cor.estimate)[ok], np.asarray(cor.cov)[ok]
+    s2 = est.var(axis=0, ddof=1)
+    se = s2 * np.sqrt(2.0 / (ok.sum() - 1))
+    z = (s2 - np.diagonal(cov, axis1=1, axis2=2).mean(0)) / se
+    assert np.all(np.abs(z) < 4.0), z
