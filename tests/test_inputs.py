@@ -346,3 +346,26 @@ def test_corrected_covariance_is_the_scatter_of_corrected_estimates(prior):
     se = s2 * np.sqrt(2.0 / (ok.sum() - 1))
     z = (s2 - np.diagonal(cov, axis1=1, axis2=2).mean(0)) / se
     assert np.all(np.abs(z) < 4.0), z
+
+
+def test_the_joint_hierarchical_model_leaves_zero_weight_pixels_out(stamps):
+    """hierarchical.joint_model (the one-stage shear posterior) takes noise maps with inf like
+    galaxy_model: a zero-weight pixel's value does not change its log density, which equals the
+    one with that pixel masked explicitly."""
+    from numpyro_shapes.hierarchical import joint_model
+
+    img, sig = stamps
+    sigma = np.full(img.shape, sig)
+    sigma[1, 2, 3] = np.inf
+    mask = np.isfinite(sigma)
+    params = {"g": jnp.array([0.01, -0.02]), "e_s": jnp.tile(E_REF, (4, 1))}
+
+    def lp(image, **kw):
+        return float(log_density(joint_model, (image,), dict(peak=1.0, **kw), params)[0])
+
+    hit = img.copy()
+    hit[1, 2, 3] += 1e3
+    a = lp(img, noise_sigma=sigma)
+    assert a == lp(hit, noise_sigma=sigma)
+    np.testing.assert_allclose(a, lp(img, noise_sigma=sig, mask=mask), rtol=1e-13)
+    assert a != lp(img, noise_sigma=sig)  # the pixel counts without its zero weight
