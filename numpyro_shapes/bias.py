@@ -805,9 +805,9 @@ class Corrected(NamedTuple):
         cov: ``(n, k, k)`` the estimate's covariance to leading order, $F^{-1}$ at the mode
             (the inverse of the likelihood's Fisher information, :attr:`MapFit.fisher`; NaN
             where not valid). The corrected MAP is the MLE to first order (its prior term
-            $F^{-1}\nabla L_p$ is removed), so its sampling covariance is the Cramér–Rao bound,
+            $F^{-1}\\nabla L_p$ is removed), so its sampling covariance is the Cramér–Rao bound,
             not the posterior's $H^{-1}$; the correction itself changes it at relative
-            $O(\nu^{-2})$ (``docs/derivations.md``).
+            $O(\\nu^{-2})$ (``docs/derivations.md``).
     """
 
     estimate: jax.Array

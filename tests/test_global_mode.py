@@ -60,15 +60,25 @@ def test_issue_33_reproducer_returns_the_global_mode(reproducer):
     image, sigma = reproducer
     without = fit_map(galaxy_model, image, noise_sigma=sigma, peak=1.0, method="fast", screen_gap=None)
     fit = fit_map(galaxy_model, image, noise_sigma=sigma, peak=1.0, method="fast")
-    robust = fit_map(galaxy_model, image, noise_sigma=sigma, peak=1.0)
     # without the screen: the secondary maximum, reported CONVERGED (the bug the screen fixes)
     assert int(without.status[0]) == FitStatus.CONVERGED
     assert float(without.params["e"][0, 0]) < 0
-    # with it: the global mode, the robust path's, from the rival start
+    # with it: the global mode, from the rival start. The oracle is independent of every fitter:
+    # NumPyro's log density on a 0.01 grid over the disk, whose best point the mode must beat
+    # and lie next to (the mode is a maximum, so no grid point is higher)
     assert int(fit.status[0]) == FitStatus.CONVERGED
-    np.testing.assert_allclose(fit.params["e"][0], robust.params["e"][0], atol=1e-7)
-    assert float(fit.log_density[0]) > float(without.log_density[0]) + 1.0
     assert int(fit.best_start[0]) == 2  # fast.RIVAL_START
+    from numpyro.infer.util import log_density
+
+    u = np.arange(-0.995, 1.0, 0.01)
+    grid = np.stack(np.meshgrid(u, u), -1).reshape(-1, 2)
+    grid = jnp.asarray(grid[np.hypot(grid[:, 0], grid[:, 1]) < 0.995])
+    kw = dict(image=image, noise_sigma=sigma, peak=1.0)
+    lp = jax.jit(jax.vmap(lambda e: log_density(galaxy_model, (), kw, {"e": e})[0]))(grid)
+    best = int(jnp.argmax(lp))
+    assert float(fit.log_density[0]) >= float(lp[best]) - 1e-9
+    assert float(jnp.linalg.norm(fit.params["e"][0] - grid[best])) < 0.015
+    assert float(fit.log_density[0]) > float(without.log_density[0]) + 1.0
 
 
 A = jnp.asarray(np.outer(np.hanning(8), np.hanning(8)))

@@ -431,8 +431,7 @@ def _screen_fallback(out, extra, again, redo, fast_rows, spec, fast: FastSetting
     if not rows.size:
         return out, extra, fast_rows
     sub = sig[rows] if per_gal else sig
-    got = _run_chunks(_runner(model, model_kwargs, _rival_settings(fast), per_gal), images[rows], sub, per_gal, batch_size,
-                      exact=True, rows=(np.asarray(out.flat)[rows],))
+    got = _fit_from(np.asarray(out.flat)[rows], rows, fast, images, sig, per_gal, model, model_kwargs, batch_size)
     got, unresolved = _resolve_rivals(got, spec, fast, screen_gap, images[rows], sub, per_gal, model, model_kwargs, batch_size)
     status = np.asarray(got.fit.status)
     keep = (status == FitStatus.CONVERGED) | (status == FitStatus.MULTIMODAL)
@@ -443,6 +442,16 @@ def _screen_fallback(out, extra, again, redo, fast_rows, spec, fast: FastSetting
     fast_rows = fast_rows.copy()
     fast_rows[rows[keep]] = True
     return out, extra, fast_rows
+
+
+def _fit_from(starts: np.ndarray, rows: np.ndarray, fast: FastSettings, images: np.ndarray, sig, per_gal: bool,
+              model: Callable, model_kwargs: dict, batch_size: int) -> FastFit:
+    """Fast fits of ``images[rows]`` started at ``starts`` (``(len(rows), k)``, the model's
+    parameters, flat) with the screen's second-fit settings (:func:`_rival_settings`), in
+    fixed-length chunks: one compilation for any count of rows."""
+    sub = sig[rows] if per_gal else sig
+    return _run_chunks(_runner(model, model_kwargs, _rival_settings(fast), per_gal), images[rows], sub, per_gal, batch_size,
+                       exact=True, rows=(starts,))
 
 
 def _resolve_rivals(out: FastFit, spec, fast: FastSettings, screen_gap: float, images: np.ndarray, sig, per_gal: bool,
@@ -463,18 +472,13 @@ def _resolve_rivals(out: FastFit, spec, fast: FastSettings, screen_gap: float, i
     cand = np.flatnonzero((status == FitStatus.CONVERGED) & (np.asarray(out.rival_gap) < screen_gap))
     if not cand.size:
         return out, cand
-    sub = sig[cand] if per_gal else sig
-    second = _rival_settings(fast)
-    got = _run_chunks(_runner(model, model_kwargs, second, per_gal), images[cand], sub, per_gal, batch_size, exact=True,
-                      rows=(np.asarray(out.rival_start)[cand],))
+    got = _fit_from(np.asarray(out.rival_start)[cand], cand, fast, images, sig, per_gal, model, model_kwargs, batch_size)
     lp1 = np.asarray(out.fit.log_density)[cand]
     tie_tol = 1e-9 * np.maximum(1.0, np.abs(lp1))
     # a second fit not yet converged goes on once from its end point
     more = np.flatnonzero(np.asarray(got.fit.status) != FitStatus.CONVERGED)
     if more.size:
-        sub2 = sig[cand[more]] if per_gal else sig
-        on = _run_chunks(_runner(model, model_kwargs, second, per_gal), images[cand[more]], sub2, per_gal, batch_size, exact=True,
-                         rows=(np.asarray(got.fit.flat)[more],))
+        on = _fit_from(np.asarray(got.fit.flat)[more], cand[more], fast, images, sig, per_gal, model, model_kwargs, batch_size)
         got = _set_rows(got, more, on)
     lp2 = np.asarray(got.fit.log_density)
     conv2 = np.asarray(got.fit.status) == FitStatus.CONVERGED

@@ -202,6 +202,10 @@ def _fit_one_fast(image, noise_sigma, x_start=None, *, model, kwargs, opts: Fast
         out = _Terms(jnp.where(jnp.isfinite(f), f, jnp.inf), g, 0.5 * (h + h.T))
         return out._replace(jac=jac, hess_mu=hmu, f_raw=f, mean=m) if derivs else out
 
+    def objective(mean_fn, lp_fn, z):
+        r"""$f = \tfrac12\sum_p w_p\,[d_p - \mu_p]^2 - \log p$ at ``z`` for mean ``mean_fn`` and log prior ``lp_fn``."""
+        return 0.5 * jnp.sum(weight * (d - mean_fn(z)) ** 2) - lp_fn(z)
+
     mean_x = lambda xf: mean(constrain(xf))  # noqa: E731
     mean_gn = (lambda xf: mean(constrain(xf), coarse_kw)) if coarse else mean_x  # noqa: E731
     lp_x = lambda xf: log_prior(constrain(xf))  # noqa: E731
@@ -235,7 +239,7 @@ def _fit_one_fast(image, noise_sigma, x_start=None, *, model, kwargs, opts: Fast
     n_gn = max(iterations - exact_steps, 0)
     if coarse:
         # starts: the moments estimate and the round galaxy; keep the better under the model itself
-        f0 = jax.vmap(lambda xf: 0.5 * jnp.sum(weight * (d - mean_x(xf)) ** 2) - lp_x(xf))(x_cands)
+        f0 = jax.vmap(lambda xf: objective(mean_x, lp_x, xf))(x_cands)
         best = jnp.argmin(jnp.where(jnp.isfinite(f0), f0, jnp.inf))
         x_start = x_cands[best]
         state = _LMState(x_start, jnp.inf, jnp.zeros(k), eye, jnp.asarray(1e-3), x_start)
@@ -255,7 +259,7 @@ def _fit_one_fast(image, noise_sigma, x_start=None, *, model, kwargs, opts: Fast
         state, _ = jax.lax.scan(make_step(False), state, None, length=n_gn)
         if coarse:  # the accepted point's f under the model itself, so the exact steps compare like with like
             x_acc = state.x_acc
-            f_exact = 0.5 * jnp.sum(weight * (d - mean_x(x_acc)) ** 2) - lp_x(x_acc)
+            f_exact = objective(mean_x, lp_x, x_acc)
             state = state._replace(f_acc=jnp.where(jnp.isfinite(f_exact), f_exact, jnp.inf))
     if exact_steps:
         state, _ = jax.lax.scan(make_step(True), state, None, length=exact_steps)
@@ -271,7 +275,7 @@ def _fit_one_fast(image, noise_sigma, x_start=None, *, model, kwargs, opts: Fast
 
     if opts.judge_last:
         t_acc = ravel_pytree(constrain(state.x_acc))[0]
-        f_t = 0.5 * jnp.sum(weight * (d - mean_t(t_try)) ** 2) - lp_t(t_try)
+        f_t = objective(mean_t, lp_t, t_try)
         theta_flat = jnp.where(improves(f_t), t_try, t_acc)
     else:
         theta_flat = t_try
@@ -298,7 +302,7 @@ def _fit_one_fast(image, noise_sigma, x_start=None, *, model, kwargs, opts: Fast
     mean_screen = lambda tf: mean(unravel_t(tf), screen_kw)  # noqa: E731
 
     def f_screen(tf):
-        return 0.5 * jnp.sum(weight * (d - mean_screen(tf)) ** 2) - lp_t(tf)
+        return objective(mean_screen, lp_t, tf)
 
     points = jnp.asarray(grid.points, theta_flat.dtype)
     t_grid = jnp.tile(theta_flat, (points.shape[0], 1)).at[:, offset : offset + dim].set(points)
