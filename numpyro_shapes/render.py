@@ -595,27 +595,10 @@ def gaussian_image(
             raise ShapesShapeError(f"e must have shape (2,) for one galaxy (vmap for many), got {np.shape(e)}")
         if quad_order is None:
             quad_order = quad_order_for(e, size, psf_sigma=psf_sigma, pixel_scale=pixel_scale)
-    if quad_order is None:
-        quad_order = DEFAULT_QUAD_ORDER
-    quad_order = int(quad_order)
-    if quad_order < 1:
-        raise ShapesValueError(f"quad_order must be >= 1, got {quad_order}")
-
     e = jnp.asarray(e)
     out_dtype = jnp.result_type(e, jnp.asarray(size), float)
-    try:
-        dtype = out_dtype if compute_dtype is None else jnp.dtype(compute_dtype)
-    except TypeError:
-        dtype = None
-    if dtype is None or not jnp.issubdtype(dtype, jnp.floating):
-        raise ShapesValueError(f"compute_dtype must be a floating type (e.g. 'float32'), got {compute_dtype!r}")
-    cov = (covariance(e, size, psf_sigma) / pixel_scale**2).astype(dtype)
-    if center is None:
-        c_pix = jnp.array([0.5 * nx, 0.5 * ny], dtype=dtype)
-    else:
-        c_pix = (jnp.asarray(center) / pixel_scale).astype(dtype)
-    n = max(ny, nx)
-    img = _render_square(cov, c_pix, n, quad_order, bool(custom_derivatives))[:ny, :nx].astype(out_dtype)
+    img = _render_pixels(covariance(e, size, psf_sigma), center, ny, nx, pixel_scale, quad_order, custom_derivatives,
+                         compute_dtype, out_dtype)
     # Under jit nothing above raises: an invalid galaxy must still give NaN pixels (size <= 0
     # or psf_sigma <= 0 would otherwise render as |size|, |psf_sigma|, and |e| = 1 as a finite
     # degenerate line).
@@ -699,13 +682,23 @@ def gaussian_image_cov(
                 raise ShapesShapeError(f"center must be (x, y), shape (2,), got {np.shape(center)}")
         if quad_order is None:
             quad_order = quad_order_for_cov(c, pixel_scale=pixel_scale)
+    cov = jnp.asarray(cov)
+    img = _render_pixels(cov, center, ny, nx, pixel_scale, quad_order, custom_derivatives, compute_dtype,
+                         jnp.result_type(cov, float))
+    valid = (cov[0, 0] > 0) & (cov[0, 0] * cov[1, 1] - cov[0, 1] * cov[1, 0] > 0)
+    return jnp.where(valid, flux * img, jnp.nan)
+
+
+def _render_pixels(cov, center, ny: int, nx: int, pixel_scale, quad_order, custom_derivatives, compute_dtype,
+                   out_dtype) -> jax.Array:
+    """The unit-flux pixel integrals of one Gaussian of covariance ``cov`` (physical units) on an
+    ``(ny, nx)`` stamp: ``quad_order`` (default :data:`DEFAULT_QUAD_ORDER`) and ``compute_dtype``
+    checked, coordinates in pixels, computed in ``compute_dtype`` and returned as ``out_dtype``."""
     if quad_order is None:
         quad_order = DEFAULT_QUAD_ORDER
     quad_order = int(quad_order)
     if quad_order < 1:
         raise ShapesValueError(f"quad_order must be >= 1, got {quad_order}")
-    cov = jnp.asarray(cov)
-    out_dtype = jnp.result_type(cov, float)
     try:
         dtype = out_dtype if compute_dtype is None else jnp.dtype(compute_dtype)
     except TypeError:
@@ -718,9 +711,7 @@ def gaussian_image_cov(
     else:
         c_pix = (jnp.asarray(center) / pixel_scale).astype(dtype)
     n = max(ny, nx)
-    img = _render_square(cov_pix, c_pix, n, quad_order, bool(custom_derivatives))[:ny, :nx].astype(out_dtype)
-    valid = (cov[0, 0] > 0) & (cov[0, 0] * cov[1, 1] - cov[0, 1] * cov[1, 0] > 0)
-    return jnp.where(valid, flux * img, jnp.nan)
+    return _render_square(cov_pix, c_pix, n, quad_order, bool(custom_derivatives))[:ny, :nx].astype(out_dtype)
 
 
 def _check_shape(shape: Sequence[int]) -> tuple[int, int]:
