@@ -7,6 +7,8 @@ parameters, e, or 6, e, size, flux and centroid) at S/N 10:
     fallback on), timed after a warm-up call of the same shape, beside
     ``galsim.hsm.FindAdaptiveMom`` on the same stamps in the same run;
   * the same without the screen (``screen_gap=None``), for the count it removes;
+  * ``method="robust"`` (candidate grid, BFGS from three starts, edge probe), the reference the
+    fast path must match to be the default (``--methods`` picks which of the three run);
   * for every galaxy flagged ``CONVERGED``, an independent search written here from NumPyro's
     own pieces (``numpyro.infer.util.log_density``, not the package's fitters): the log density
     on a dense Cartesian grid of ellipticities (spacing ``--step``, default 0.1, |e| <= 0.99) with the other
@@ -15,8 +17,7 @@ parameters, e, or 6, e, size, flux and centroid) at S/N 10:
     density is within 8 of the mode's. A Newton end point above the fitted mode's log density
     by more than 1e-6 (a stationary point, decrement < 1e-10) proves the fit was not global.
 
-Prints, per configuration: the counts of non-global modes flagged ``CONVERGED`` (goal 0) with
-and without the screen, the count flagged ``MULTIMODAL``, the status counts and the fast fit's
+Prints, per configuration and fit: the count of non-global modes flagged ``CONVERGED`` (goal 0), the count flagged ``MULTIMODAL``, the status counts and the fast fit's
 throughput ratio to hsm; writes ``benchmarks/results/global.json``.
 
     python benchmarks/bench_global.py               # 10^5 stamps per configuration
@@ -144,7 +145,7 @@ def _global_search(images, sig, kw, fit, grid: np.ndarray, chunk: int = 256):
     return np.concatenate(lps), np.concatenate(es)
 
 
-def run_config(name: str, n: int, step: float, seed: int) -> dict:
+def run_config(name: str, n: int, step: float, seed: int, methods: tuple[str, ...] = ("screen", "no_screen", "robust")) -> dict:
     kw, prior_truth = _config(name)
     key_e, key_n = jax.random.split(jax.random.PRNGKey(seed))
     e_true = sims.population(key_e, n, 0.3) if prior_truth else jnp.tile(jnp.array([0.3, 0.0]), (n, 1))
@@ -152,10 +153,11 @@ def run_config(name: str, n: int, step: float, seed: int) -> dict:
     sig = float(st.noise_sigma)
     images = np.asarray(st.image)
     out = {"n": n}
-    for label, extra in (("screen", {}), ("no_screen", {"screen_gap": None})):
-        fit_map(galaxy_model, images, noise_sigma=sig, method="fast", **extra, **kw)  # warm-up: every program it runs compiled
+    for label in methods:
+        extra = {"screen": dict(method="fast"), "no_screen": dict(method="fast", screen_gap=None), "robust": dict(method="robust")}[label]
+        fit_map(galaxy_model, images, noise_sigma=sig, **extra, **kw)  # warm-up: every program it runs compiled
         t = time.perf_counter()
-        fit = fit_map(galaxy_model, images, noise_sigma=sig, method="fast", **extra, **kw)
+        fit = fit_map(galaxy_model, images, noise_sigma=sig, **extra, **kw)
         t_fit = time.perf_counter() - t
         t_hsm = _hsm_seconds(images)
         status = np.asarray(fit.status)
@@ -176,10 +178,9 @@ def run_config(name: str, n: int, step: float, seed: int) -> dict:
 
 
 def _sub(fit, rows):
-    """The rows ``rows`` of a MapFit (its static spec kept)."""
-    return fit._replace(**{k: (jax.tree_util.tree_map(lambda a: np.asarray(a)[rows], getattr(fit, k)))
-                           for k in ("params", "flat", "log_density", "grad_norm", "decrement", "hessian", "n_iter",
-                                     "best_start", "status", "noise_sigma")})
+    """The rows ``rows`` of a MapFit: every per-galaxy field (its static spec kept)."""
+    return fit._replace(**{k: jax.tree_util.tree_map(lambda a: np.asarray(a)[rows], getattr(fit, k))
+                           for k in fit._fields if k != "spec" and getattr(fit, k) is not None})
 
 
 def main(argv=None) -> dict:
@@ -188,13 +189,15 @@ def main(argv=None) -> dict:
     ap.add_argument("--configs", default="fixed-mle-2,fixed-map-2,prior-mle-2,prior-map-2,fixed-mle-6,fixed-map-6,prior-mle-6,prior-map-6")
     ap.add_argument("--step", type=float, default=0.1, help="spacing of the independent search's grid (default 0.1)")
     ap.add_argument("--seed", type=int, default=202)
+    ap.add_argument("--methods", default="screen,no_screen,robust",
+                    help="fits to check: the fast path with its screen, without it, and the robust path")
     ap.add_argument("--out", default=os.path.join(HERE, "results", "global.json"))
     args = ap.parse_args(argv)
     print(f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores, jax {jax.__version__}, galsim {galsim.__version__}")
     res = {"n": args.n, "step": args.step, "seed": args.seed, "jax": jax.__version__, "cores": os.cpu_count(),
            "date": time.strftime("%Y-%m-%d"), "configs": {}}
     for name in args.configs.split(","):
-        res["configs"][name] = run_config(name, args.n, args.step, args.seed)
+        res["configs"][name] = run_config(name, args.n, args.step, args.seed, tuple(args.methods.split(",")))
     os.makedirs(os.path.dirname(args.out), exist_ok=True)
     with open(args.out, "w") as fh:
         json.dump(res, fh, indent=1)

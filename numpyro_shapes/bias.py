@@ -976,8 +976,9 @@ def fit_and_correct(model: Callable, images: jax.Array, *, noise_sigma: jax.Arra
     $F^{-1}\nabla L_p$ are built from the derivatives $\partial\mu_p$, $\partial^2\mu_p$ that
     the fit's final diagnosis has already computed at the mode (:func:`first_order_gaussian`),
     so the correction costs a few small contractions per galaxy instead of a second pass through
-    the renderer; rows refitted by the robust fallback, and every row of ``method="robust"``,
-    get their terms from :func:`correct`'s evaluator.
+    the renderer; rows refitted by the robust fallback, and every row of the robust path
+    (``method="robust"``, or ``"auto"`` for a model the fast path cannot take), get their terms
+    from :func:`correct`'s evaluator.
 
     Args:
         model: as :func:`~numpyro_shapes.fit.fit_map`.
@@ -994,10 +995,13 @@ def fit_and_correct(model: Callable, images: jax.Array, *, noise_sigma: jax.Arra
         as :func:`~numpyro_shapes.fit.fit_map` and :func:`correct`.
     """
     require_x64("fit_and_correct")
-    if kwargs.get("method", inspect.signature(fit_map).parameters["method"].default) != "fast":
+    if kwargs.get("method", inspect.signature(fit_map).parameters["method"].default) == "robust":
         fit = fit_map(model, images, noise_sigma=noise_sigma, **kwargs)
         return fit, correct(fit, order=1)
-    fit, (b, p), fast_rows = _fit_with(_first_order_at_mode, model, images, noise_sigma=noise_sigma, **kwargs)
+    fit, extra, fast_rows = _fit_with(_first_order_at_mode, model, images, noise_sigma=noise_sigma, **kwargs)
+    if extra is None:  # method="auto" chose the robust path
+        return fit, correct(fit, order=1)
+    b, p = extra
     b, p = np.array(b), np.array(p)
     redo = np.flatnonzero(~fast_rows)
     if redo.size:

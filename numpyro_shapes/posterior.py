@@ -421,8 +421,8 @@ def sample(
 ) -> Any:
     r"""Posterior draws of ``model`` for one stamp or a batch, started from the MAP.
 
-    The MAP (:func:`~numpyro_shapes.fit.fit_map`, ``method="fast"`` with its robust fallback
-    where the model allows it) gives each galaxy's mode :math:`\hat\theta` and observed
+    The MAP (:func:`~numpyro_shapes.fit.fit_map` with its defaults: the fast path, with its
+    robust fallback, where the model allows it) gives each galaxy's mode :math:`\hat\theta` and observed
     information :math:`H = -\nabla^2_\theta \log p(\hat\theta \mid d)`, in the model's own
     parameters.
 
@@ -519,15 +519,7 @@ def sample(
                                                        data_arg=data_arg, noise_arg=noise_arg, obs_site=obs_site)
 
     if fit is None:
-        fk = dict(method="fast")
-        fk.update(fit_kwargs or {})
-        try:
-            fit = fit_map(model, images, noise_sigma=noise_sigma, **fk, model_kwargs=model_kwargs)
-        except ShapesValueError as err:
-            if "method='fast'" not in str(err) or "method" in (fit_kwargs or {}):
-                raise
-            fk["method"] = "robust"
-            fit = fit_map(model, images, noise_sigma=noise_sigma, **fk, model_kwargs=model_kwargs)
+        fit = fit_map(model, images, noise_sigma=noise_sigma, **(fit_kwargs or {}), model_kwargs=model_kwargs)
     imgs = jnp.asarray(images, dtype=jnp.float64)
     imgs = imgs[None] if imgs.ndim == 2 else imgs
     n = imgs.shape[0]

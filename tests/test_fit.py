@@ -537,6 +537,24 @@ def test_coarse_kwargs_auto_takes_the_models_own_where_it_applies():
         fit_map(galaxy_model, jnp.zeros((10, 10)), noise_sigma=1.0, flux=FLUX, method="fast", coarse_kwargs="yes")
 
 
+def test_method_auto_takes_the_fast_path_where_it_can_and_the_robust_one_elsewhere(key):
+    """``method="auto"`` (the default) is ``"fast"`` for a Gaussian likelihood with a fixed sigma
+    (bit-equal results) and ``"robust"`` for a model the fast path refuses, whose mode is
+    checked against its stationarity condition: for ``x_p ~ N(0, s^2)``, ``N`` pixels and
+    ``s ~ LogNormal(0, 1)``, ``d/ds log p = -(N + 1)/s + sum(x^2)/s^3 - log(s)/s = 0``."""
+    st = sims.noisy_stamps(key, jnp.tile(E_REF, (3, 1)), snr=20.0)
+    auto = fit_map(galaxy_model, st.image, noise_sigma=st.noise_sigma, flux=FLUX)
+    fast = fit_map(galaxy_model, st.image, noise_sigma=st.noise_sigma, flux=FLUX, method="fast")
+    np.testing.assert_array_equal(np.asarray(auto.flat), np.asarray(fast.flat))
+    np.testing.assert_array_equal(np.asarray(auto.status), np.asarray(fast.status))
+    x = np.random.default_rng(5).normal(0.0, 2.0, (2, 10, 10))
+    fit = fit_map(_latent_scale, x, noise_sigma=1.0)
+    s_hat = np.asarray(fit.params["s"])
+    ss = np.sum(x**2, axis=(1, 2))
+    np.testing.assert_allclose(ss / s_hat**2, 100 + 1 + np.log(s_hat), rtol=1e-10)
+    assert np.all(np.asarray(fit.status) == FitStatus.CONVERGED)
+
+
 def test_fast_path_rejects_what_it_cannot_fit(key):
     st = sims.noisy_stamps(key, jnp.tile(E_REF, (3, 1)), snr=20.0)
     for _ in range(2):  # the check's answer is cached: the second call must refuse too
@@ -547,7 +565,9 @@ def test_fast_path_rejects_what_it_cannot_fit(key):
     with pytest.raises(ShapesValueError, match="exact_steps"):
         fit_map(galaxy_model, st.image, noise_sigma=1.0, flux=FLUX, method="fast", iterations=2, exact_steps=3)
     with pytest.raises(ShapesValueError, match="coarse_kwargs"):
-        fit_map(galaxy_model, st.image, noise_sigma=1.0, flux=FLUX, coarse_kwargs={"quad_order": 4})
+        fit_map(galaxy_model, st.image, noise_sigma=1.0, flux=FLUX, method="robust", coarse_kwargs={"quad_order": 4})
+    with pytest.raises(ShapesValueError, match="coarse_kwargs applies to the fast path only.*sigma to be fixed"):
+        fit_map(_latent_scale, st.image, noise_sigma=1.0, coarse_kwargs={"quad_order": 4})  # "auto" chose robust
     with pytest.raises(ShapesValueError, match="coarse_kwargs"):
         fit_map(galaxy_model, st.image, noise_sigma=1.0, flux=FLUX, method="fast", exact_steps=0,
                 coarse_kwargs={"quad_order": 4})

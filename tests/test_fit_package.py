@@ -67,7 +67,7 @@ def test_fit_map_signature_is_unchanged():
         ("model", inspect.Parameter.empty), ("images", inspect.Parameter.empty), ("noise_sigma", None), ("mask", None),
         ("weight", None), ("radii", (0.25, 0.5, 0.75, 0.9, 0.97)), ("n_angles", 8), ("n_starts", 3), ("maxiter", 50), ("gtol", 1e-5),
         ("newton_steps", None), ("tol", 1e-16), ("boundary", 1e-3), ("edge_radii", (0.99, 0.995, 0.999)), ("batch_size", "auto"),
-        ("key", None), ("nan_policy", "raise"), ("method", "robust"), ("iterations", None), ("exact_steps", 3), ("quick", "auto"),
+        ("key", None), ("nan_policy", "raise"), ("method", "auto"), ("iterations", None), ("exact_steps", 3), ("quick", "auto"),
         ("fallback", True), ("coarse_kwargs", "auto"), ("screen_gap", 5.0), ("model_kwargs", None),
         ("data_arg", "image"), ("noise_arg", "noise_sigma"), ("obs_site", "image"), ("kwargs", inspect.Parameter.empty),
     ]

@@ -10,27 +10,34 @@ import pytest
 
 from numpyro_shapes import FitStatus, UniformDisk, fit_map, galaxy_model, sims
 from numpyro_shapes.errors import ShapesValueError
-from numpyro_shapes.fit import SCREEN_RADIUS, rival_basin, screen_grid
+from numpyro_shapes.fit import SCREEN_NEAR, SCREEN_RADIUS, rival_basin, screen_grid
 
 pytestmark = pytest.mark.xdist_group("fast_fits")
 
 
-@pytest.mark.parametrize("dim", [1, 2])
-def test_screen_grid_neighbours_are_symmetric_and_local(dim):
-    g = screen_grid(dim)
+@pytest.mark.parametrize("dim, kw, size", [(1, {}, 9), (2, {}, 33), (2, dict(radii=(0.35, 0.65, 0.88), stagger=False), 25)])
+def test_screen_grid_neighbours_are_symmetric_and_local(dim, kw, size):
+    g = screen_grid(dim, **kw)
     m = g.points.shape[0]
-    assert m == (7 if dim == 1 else 25)
+    assert m == size
     for i in range(m):
+        near = []
         for j in g.neighbours[i]:
             if j < m:
                 assert i in g.neighbours[j]  # a symmetric relation
-                assert 0 < np.linalg.norm(g.points[i] - g.points[j]) < 0.7
+                assert 0 < np.linalg.norm(g.points[i] - g.points[j]) < 0.75
+                near.append(j)
+        if dim == 2 and i > 0:  # the nearest point of each adjacent circle is a neighbour
+            r = np.linalg.norm(g.points, axis=1)
+            for other in {np.round(r[j], 6) for j in near} - {np.round(r[i], 6)}:
+                ring = np.flatnonzero(np.isclose(r, other))
+                assert ring[np.argmin(np.linalg.norm(g.points[ring] - g.points[i], axis=1))] in near
 
 
 def test_rival_basin_finds_the_far_local_minimum_and_only_it():
     g = screen_grid(2)
     pts = g.points
-    mode, rival = pts[1], pts[1 + 8 + 4]  # (0.35, 0) on the first circle, (-0.65, 0) on the second
+    mode, rival = pts[1], pts[1 + 8 + 4]  # (0.35, 0) on the first circle, a point opposite it on the second
     # two wells: the mode's (deeper) and a rival's 0.5 above it
     f = np.minimum(10 * np.sum((pts - mode) ** 2, -1), 0.5 + 10 * np.sum((pts - rival) ** 2, -1))
     res = rival_basin(jnp.asarray(f), 0.0, jnp.asarray(mode), g)
@@ -40,6 +47,20 @@ def test_rival_basin_finds_the_far_local_minimum_and_only_it():
     res1 = rival_basin(jnp.asarray(10 * np.sum((pts - mode) ** 2, -1)), 0.0, jnp.asarray(mode), g)
     assert np.isinf(res1.gap)
     np.testing.assert_allclose(res1.point, mode)
+    # a basin between grid points: two far neighbours of equal f within SCREEN_NEAR of the mode's
+    # (neither a strict local minimum) give a rival start at one of them; farther up, none
+    ridge = 10 * np.sum((pts - mode) ** 2, -1)
+    a, b = 1 + 8 + 4, int(g.neighbours[1 + 8 + 4][0])
+    assert np.linalg.norm(pts[b] - mode) > SCREEN_RADIUS
+    for level, found in ((0.5 * SCREEN_NEAR, True), (2 * SCREEN_NEAR, False)):
+        f2 = ridge.copy()
+        f2[[a, b]] = level
+        res2 = rival_basin(jnp.asarray(f2), 0.0, jnp.asarray(mode), g)
+        if found:
+            np.testing.assert_allclose(res2.gap, level)
+            assert any(np.allclose(res2.point, pts[k]) for k in (a, b))
+        else:
+            assert np.isinf(res2.gap)
     # the grid's local minimum at the mode, seen from a mode estimate within SCREEN_RADIUS of it,
     # is that mode's own basin: the rival is still the far one
     near = mode + np.array([0.0, 0.9 * SCREEN_RADIUS])
@@ -50,35 +71,40 @@ def test_rival_basin_finds_the_far_local_minimum_and_only_it():
 def reproducer():
     """Stamp 8174 of issue 33: e = (0.3, 0), S/N 10, where the fast fit without the screen stops
     at a secondary maximum (e ≈ (-0.78, -0.19)) that the robust path ranks below
-    e ≈ (0.77, 0.11)."""
+    e ≈ (0.77, 0.11); and a prior-drawn stamp (MLE, S/N 10) whose global mode
+    (e ≈ (0.76, -0.13), 0.15 above the fast fit's e ≈ (0.29, -0.64)) lies in a basin between
+    the points of the first screen grid (three circles of 8 angles, no grid local minimum there)."""
     key = jax.random.split(jax.random.PRNGKey(202), 3)[1]
     st = sims.noisy_stamps(key, jnp.tile(jnp.array([0.3, 0.0]), (10000, 1)), snr=10)
-    return np.asarray(st.image[8174]), float(sims.noise_sigma_for_snr(10))
+    st2 = sims.noisy_stamps(jax.random.PRNGKey(7), sims.population(jax.random.PRNGKey(3), 3000, 0.3), snr=10)
+    return np.stack([np.asarray(st.image[8174]), np.asarray(st2.image[686])]), float(sims.noise_sigma_for_snr(10))
 
 
 def test_issue_33_reproducer_returns_the_global_mode(reproducer):
-    image, sigma = reproducer
-    without = fit_map(galaxy_model, image, noise_sigma=sigma, peak=1.0, method="fast", screen_gap=None)
-    fit = fit_map(galaxy_model, image, noise_sigma=sigma, peak=1.0, method="fast")
-    # without the screen: the secondary maximum, reported CONVERGED (the bug the screen fixes)
-    assert int(without.status[0]) == FitStatus.CONVERGED
+    images, sigma = reproducer
+    without = fit_map(galaxy_model, images, noise_sigma=sigma, peak=1.0, method="fast", screen_gap=None)
+    fit = fit_map(galaxy_model, images, noise_sigma=sigma, peak=1.0)  # the default: method="auto", the fast path
+    # without the screen: secondary maxima, reported CONVERGED (the bug the screen fixes)
+    assert without.status_names() == ["CONVERGED"] * 2
     assert float(without.params["e"][0, 0]) < 0
-    # with it: the global mode, from the rival start. The oracle is independent of every fitter:
-    # NumPyro's log density on a 0.01 grid over the disk, whose best point the mode must beat
+    # with it: the global modes, from the rival start. The oracle is independent of every fitter:
+    # NumPyro's log density on a 0.01 grid over the disk, whose best point each mode must beat
     # and lie next to (the mode is a maximum, so no grid point is higher)
-    assert int(fit.status[0]) == FitStatus.CONVERGED
-    assert int(fit.best_start[0]) == 2  # fast.RIVAL_START
+    assert fit.status_names() == ["CONVERGED"] * 2
+    assert np.all(np.asarray(fit.best_start) == 2)  # fast.RIVAL_START
     from numpyro.infer.util import log_density
 
     u = np.arange(-0.995, 1.0, 0.01)
     grid = np.stack(np.meshgrid(u, u), -1).reshape(-1, 2)
     grid = jnp.asarray(grid[np.hypot(grid[:, 0], grid[:, 1]) < 0.995])
-    kw = dict(image=image, noise_sigma=sigma, peak=1.0)
-    lp = jax.jit(jax.vmap(lambda e: log_density(galaxy_model, (), kw, {"e": e})[0]))(grid)
-    best = int(jnp.argmax(lp))
-    assert float(fit.log_density[0]) >= float(lp[best]) - 1e-9
-    assert float(jnp.linalg.norm(fit.params["e"][0] - grid[best])) < 0.015
-    assert float(fit.log_density[0]) > float(without.log_density[0]) + 1.0
+    on_grid = jax.jit(jax.vmap(lambda e, image: log_density(galaxy_model, (), dict(image=image, noise_sigma=sigma, peak=1.0),
+                                                            {"e": e})[0], in_axes=(0, None)))
+    for i, image in enumerate(images):
+        lp = on_grid(grid, image)
+        best = int(jnp.argmax(lp))
+        assert float(fit.log_density[i]) >= float(lp[best]) - 1e-9, i
+        assert float(jnp.linalg.norm(fit.params["e"][i] - grid[best])) < 0.015, i
+        assert float(fit.log_density[i]) > float(without.log_density[i]) + 0.1, i
 
 
 A = jnp.asarray(np.outer(np.hanning(8), np.hanning(8)))
@@ -119,7 +145,7 @@ def test_the_robust_fallback_modes_are_screened_too():
     key_e, key_n = jax.random.split(jax.random.PRNGKey(202))
     st = sims.noisy_stamps(key_n, sims.population(key_e, 5000, 0.3), snr=10)
     image, sigma = np.asarray(st.image[1825]), float(st.noise_sigma)
-    robust = fit_map(galaxy_model, image, noise_sigma=sigma, peak=1.0)
+    robust = fit_map(galaxy_model, image, noise_sigma=sigma, peak=1.0, method="robust")
     plain = fit_map(galaxy_model, image, noise_sigma=sigma, peak=1.0, method="fast", fallback=False)
     fit = fit_map(galaxy_model, image, noise_sigma=sigma, peak=1.0, method="fast")
     assert int(plain.status[0]) != FitStatus.CONVERGED  # so the fallback runs

@@ -20,7 +20,7 @@ from .problem import _spec_of
 from .results import ELLIPTICITY_SITES, FitStatus, MapFit, _site_index
 from .status import LOW_INFORMATION_SIGMA, e_information_sigma
 from .robust import RobustSettings
-from .runners import _check_fixed_scale, _runner
+from .runners import _check_fixed_scale, _fast_refusal, _runner
 
 
 def fit_map(
@@ -42,7 +42,7 @@ def fit_map(
     batch_size: int | str = "auto",
     key: jax.Array | None = None,
     nan_policy: str = "raise",
-    method: str = "robust",
+    method: str = "auto",
     iterations: int | None = None,
     exact_steps: int = 3,
     quick: tuple[int, int] | str | None = "auto",
@@ -97,13 +97,17 @@ def fit_map(
         nan_policy: ``"raise"`` (default) rejects NaN/inf pixels with a typed error;
             ``"flag"`` fits every stamp and flags those galaxies ``NON_FINITE``, leaving the
             rest of the batch untouched.
-        method: ``"robust"`` (default): the candidate grid, NumPyro BFGS from the best
-            ``n_starts``, Newton polish and the edge probe, for any model. ``"fast"``: for a
-            Gaussian observation site with a fixed noise scale only: two starts (moments,
-            round), ``iterations`` Levenberg–Marquardt steps on forward-mode Jacobians (the
-            last ``exact_steps`` with the exact Hessian), the same diagnosis (no edge probe)
-            and the global-mode screen (``screen_gap``); many times faster, for large
-            catalogues.
+        method: ``"auto"`` (default): ``"fast"`` wherever the fast path can take the model
+            (a Gaussian observation site whose sigma does not depend on the latents, and at
+            most a scalar ``handlers.scale`` on it), else ``"robust"``. ``"robust"``: the
+            candidate grid, NumPyro BFGS from the best ``n_starts``, Newton polish and the edge
+            probe, for any model. ``"fast"``: two starts (moments, round), ``iterations``
+            Levenberg–Marquardt steps on forward-mode Jacobians (the last ``exact_steps`` with
+            the exact Hessian), the same diagnosis, the global-mode screen (``screen_gap``) and
+            the edge probe of its converged modes, and the robust path for every galaxy it
+            leaves unconverged (``fallback``); a typed error for a model it cannot take.
+            ``benchmarks/bench_global.py`` compares the two against an independent global
+            search (``docs/api/fit.md``).
         iterations: steps of ``method="fast"`` (default 8 for up to two free parameters,
             else 16), the last ``exact_steps`` of them with the exact Hessian.
         exact_steps: exact-Hessian (Newton) steps at the end of ``method="fast"``.
@@ -300,11 +304,11 @@ def _fit_map(at_mode, model, images, noise_sigma, model_kwargs, opts: FitOptions
     """
     require_x64("fit_map")
     method, exact_steps, iterations, coarse_kwargs = opts.method, opts.exact_steps, opts.iterations, opts.coarse_kwargs
-    if method not in ("robust", "fast"):
-        raise ShapesValueError(f"method must be 'robust' or 'fast', got {method!r}")
-    if isinstance(coarse_kwargs, str):
+    if method not in ("auto", "robust", "fast"):
+        raise ShapesValueError(f"method must be 'auto', 'fast' or 'robust', got {method!r}")
+    if isinstance(coarse_kwargs, str) and method != "auto":
         coarse_kwargs = _auto_coarse(coarse_kwargs, model, model_kwargs, method, exact_steps)
-    if coarse_kwargs and method != "fast":
+    if coarse_kwargs and method == "robust":
         raise ShapesValueError("coarse_kwargs applies to method='fast' only")
     if iterations is not None and (int(iterations) < 1 or not 0 <= int(exact_steps) <= int(iterations)):
         raise ShapesValueError(f"need iterations >= 1 and 0 <= exact_steps <= iterations, got {iterations!r}, {exact_steps!r}")
@@ -321,6 +325,13 @@ def _fit_map(at_mode, model, images, noise_sigma, model_kwargs, opts: FitOptions
     image0 = jax.device_put(np.asarray(images)[0])
     sig0 = jax.device_put(np.asarray(sig)[0]) if per_gal else sig
     spec = _spec_of(model, model_kwargs, image0, sig0, key)
+    if method == "auto":  # the fast path wherever it can take the model
+        method = "robust" if _fast_refusal(model, model_kwargs, image0, sig0, key) is not None else "fast"
+        if isinstance(coarse_kwargs, str):
+            coarse_kwargs = _auto_coarse(coarse_kwargs, model, model_kwargs, method, exact_steps)
+        if coarse_kwargs and method != "fast":
+            raise ShapesValueError(f"coarse_kwargs applies to the fast path only, which cannot take this model: "
+                                   f"{_fast_refusal(model, model_kwargs, image0, sig0, key)}")
     if isinstance(batch_size, str):
         batch_size = auto_batch_size(len(spec.flat_names), ny * nx)
     few = len(spec.flat_names) <= 2
@@ -386,7 +397,7 @@ def _fit_map(at_mode, model, images, noise_sigma, model_kwargs, opts: FitOptions
                                                          host_sig if per_gal else sig, per_gal, model, model_kwargs,
                                                          min(int(batch_size), _REFIT_CHUNK))
     else:
-        if at_mode is not None:
+        if at_mode is not None and opts.method != "auto":
             raise ShapesValueError("at_mode needs method='fast'")
         out = _run_chunks(_runner(model, model_kwargs, robust, per_gal), images, sig, per_gal, int(batch_size))
         extra, fast_rows = None, np.zeros(n, bool)

@@ -122,10 +122,10 @@ def _runner(model: Callable, kwargs: dict, settings: RobustSettings | FastSettin
 _FIXED_SCALE: dict = {}
 
 
-def _check_fixed_scale(model, kwargs, image, noise_sigma, key) -> None:
-    """``method="fast"`` needs a Gaussian observation whose sigma does not depend on the latents,
-    and a scalar ``handlers.scale`` (if any) on the image site, which it folds into its pixel
-    weights.
+def _fast_refusal(model, kwargs, image, noise_sigma, key) -> str | None:
+    """Why ``method="fast"`` cannot fit this model (``None`` if it can): a Gaussian observation
+    whose sigma does not depend on the latents, and a scalar ``handlers.scale`` (if any) on the
+    image site, which it folds into its pixel weights.
 
     The check traces and differentiates the model once, in one small compiled probe
     (:func:`~numpyro_shapes.fit.fast._fast_path_refusal`); its answer is cached per model,
@@ -135,5 +135,11 @@ def _check_fixed_scale(model, kwargs, image, noise_sigma, key) -> None:
         if len(_FIXED_SCALE) >= _MAX_RUNNERS:
             _FIXED_SCALE.pop(next(iter(_FIXED_SCALE)))
         _FIXED_SCALE[ck] = _fast_path_refusal(model, kwargs, image, noise_sigma, key)
-    if _FIXED_SCALE[ck] is not None:
-        raise ShapesValueError(_FIXED_SCALE[ck])
+    return _FIXED_SCALE[ck]
+
+
+def _check_fixed_scale(model, kwargs, image, noise_sigma, key) -> None:
+    """:func:`_fast_refusal` as a typed error (``method="fast"`` asked for explicitly)."""
+    reason = _fast_refusal(model, kwargs, image, noise_sigma, key)
+    if reason is not None:
+        raise ShapesValueError(reason)

@@ -7,20 +7,22 @@ guards against it by fitting several starts; the fast path instead fits once and
 with every other parameter held at the mode $\hat\theta$, the objective
 $f(e) = -\log p(\hat I \mid e, \hat\nu) - \log p(e, \hat\nu)$ is evaluated on a polar grid of
 ellipticities (the round galaxy and :data:`SCREEN_ANGLES` angles on each circle of
-:data:`SCREEN_RADII`: 25 points). A grid point that is a strict
-local minimum of $f$ over its grid neighbours and lies farther than
-:data:`SCREEN_RADIUS` from $\hat e$ marks another basin. The best such point and its gap
-$\Delta = f_\text{grid} - f(\hat e)$ are returned; a gap below the fit's ``screen_gap`` sends the
-galaxy to a second fast fit started there, and the better of the two modes wins
-(:func:`~numpyro_shapes.fit.fit_map`).
+:data:`SCREEN_RADII`, every second circle rotated by half a step: 33 points). A grid point
+that is a strict local minimum of $f$ over its grid neighbours and lies farther than
+:data:`SCREEN_RADIUS` from $\hat e$ marks another basin; where there is none, a far grid point
+within :data:`SCREEN_NEAR` of the mode's $f$ may sit beside a basin narrower than the grid's
+spacing. That point and its gap $\Delta = f_\text{grid} - f(\hat e)$ are returned; a gap below
+the fit's ``screen_gap`` sends the galaxy to a second fast fit started there, and the better of
+the two modes wins (:func:`~numpyro_shapes.fit.fit_map`).
 
 Why a local minimum on the grid, not any low grid value: at S/N 10 the likelihood is broad, and
 a fifth of the galaxies have grid points a third of the unit disk away from the mode within one
-unit of $f$ (the same basin's slope); only a basin of its own makes a grid local minimum there.
-A grid value below $f(\hat e)$ proves $\hat e$ is not the global mode; a gap $\Delta > 0$ is the
-least that basin's own minimum lies below the grid point, so the threshold covers the grid's
-coarseness and, with free nuisance parameters, their re-optimisation in the other basin
-(``docs/api/fit.md`` has the measurements behind the defaults).
+unit of $f$ (the same basin's slope); only a basin of its own makes a grid local minimum there,
+and within half a unit of $f$ only 2% have such a point. A grid value below $f(\hat e)$ proves
+$\hat e$ is not the global mode; a gap $\Delta > 0$ is the least that basin's own minimum lies
+below the grid point, so the threshold covers the grid's coarseness and, with free nuisance
+parameters, their re-optimisation in the other basin (``docs/api/fit.md`` has the measurements
+behind the defaults).
 """
 
 from __future__ import annotations
@@ -32,10 +34,17 @@ import jax.numpy as jnp
 import numpy as np
 
 #: Radii of the screen's polar grid of ellipticities (with the round galaxy at its centre).
-SCREEN_RADII = (0.35, 0.65, 0.88)
+SCREEN_RADII = (0.35, 0.6, 0.8, 0.92)
 
 #: Angles per radius of the polar grid (in the ellipticity plane: 2x the position angle).
 SCREEN_ANGLES = 8
+
+#: Every second circle of the grid rotated by half an angle step (interleaved circles).
+SCREEN_STAGGER = True
+
+#: A far grid point within this of the mode's objective gets a rival fit where no far grid
+#: local minimum does (:func:`rival_basin`, rule 2).
+SCREEN_NEAR = 0.5
 
 #: A grid local minimum closer than this to the mode is the mode's own basin.
 SCREEN_RADIUS = 0.3
@@ -48,33 +57,47 @@ class ScreenGrid(NamedTuple):
     neighbours: np.ndarray  # (m, w) indices into points; m (a padding slot) where there is none
 
 
-def screen_grid(dim: int, radii: tuple = SCREEN_RADII, n_angles: int = SCREEN_ANGLES) -> ScreenGrid:
-    """The screen's grid and each point's neighbours.
+def screen_grid(dim: int, radii: tuple = SCREEN_RADII, n_angles: int = SCREEN_ANGLES,
+                stagger: bool = SCREEN_STAGGER) -> ScreenGrid:
+    r"""The screen's grid and each point's neighbours.
 
     ``dim`` = 2 (site ``e``): the round galaxy and ``n_angles`` points on each circle of
-    ``radii``; a point's neighbours are the two adjacent angles on its circle and the three
-    nearest angles on each adjacent circle (the centre neighbours the whole first circle).
+    ``radii``, at angles $2\pi j / n$ (plus $\pi / n$ on every second circle with ``stagger``,
+    so that the circles' points interleave and no direction of the ellipticity plane is missed
+    by all of them); a point's neighbours are the two adjacent angles on its circle and the
+    nearest points on each adjacent circle (three without ``stagger``, two with: the points
+    either side of its angle; the centre neighbours the whole first circle).
     ``dim`` = 1 (site ``e1``/``e2``): ``0, ±radii`` in order, each with the two beside it."""
     if dim == 1:
         pts = np.array(sorted([0.0] + [s * r for r in radii for s in (-1.0, 1.0)]))
         m = pts.size
         nbr = np.array([[i - 1 if i > 0 else m, i + 1 if i < m - 1 else m] for i in range(m)], dtype=np.int32)
         return ScreenGrid(pts.reshape(m, 1), nbr)
-    a = 2.0 * np.pi * np.arange(n_angles) / n_angles
-    pts = [(0.0, 0.0)] + [(r * np.cos(t), r * np.sin(t)) for r in radii for t in a]
+    n = int(n_angles)
+    offset = [np.pi / n * (k % 2) if stagger else 0.0 for k in range(len(radii))]
+    pts = [(0.0, 0.0)] + [(r * np.cos(2 * np.pi * j / n + o), r * np.sin(2 * np.pi * j / n + o))
+                          for r, o in zip(radii, offset) for j in range(n)]
     m = len(pts)
 
     def at(ring, j):  # index of angle j on circle ring (0: the centre)
-        return 0 if ring == 0 else 1 + (ring - 1) * n_angles + j % n_angles
+        return 0 if ring == 0 else 1 + (ring - 1) * n + j % n
 
-    rows = [[at(1, j) for j in range(n_angles)]]
+    def across(ring, j, other):  # the points of circle ``other`` nearest to point j of ``ring``
+        if other == 0:
+            return [0]
+        if not stagger:
+            return [at(other, j + d) for d in (-1, 0, 1)]
+        # staggered: circle ``other`` is rotated by +-pi/n against ``ring``
+        shift = 1 if offset[ring - 1] > offset[other - 1] else 0
+        return [at(other, j - 1 + shift), at(other, j + shift)]
+
+    rows = [[at(1, j) for j in range(n)]]
     for ring in range(1, len(radii) + 1):
-        for j in range(n_angles):
-            nb = [at(ring, j - 1), at(ring, j + 1)]
-            nb += [0] if ring == 1 else [at(ring - 1, j + d) for d in (-1, 0, 1)]
-            nb += [at(ring + 1, j + d) for d in (-1, 0, 1)] if ring < len(radii) else []
+        for j in range(n):
+            nb = [at(ring, j - 1), at(ring, j + 1)] + across(ring, j, ring - 1)
+            nb += across(ring, j, ring + 1) if ring < len(radii) else []
             rows.append(nb)
-    width = max(len(r) for r in rows)
+    width = max(len(set(r)) for r in rows)
     nbr = np.array([sorted(set(r)) + [m] * (width - len(set(r))) for r in rows], dtype=np.int32)
     return ScreenGrid(np.array(pts, dtype=np.float64), nbr)
 
@@ -87,8 +110,16 @@ class ScreenResult(NamedTuple):
 
 
 def rival_basin(f_grid: jax.Array, f_mode: jax.Array, e_mode: jax.Array, grid: ScreenGrid,
-                radius: float = SCREEN_RADIUS) -> ScreenResult:
-    r"""The best grid local minimum of ``f`` away from the mode.
+                radius: float = SCREEN_RADIUS, near: float = SCREEN_NEAR) -> ScreenResult:
+    r"""The best start for a rival fit on the grid, away from the mode.
+
+    Two rules, in order. (1) The best strict local minimum of $f$ over its grid neighbours
+    farther than ``radius`` from $\hat e$: another basin. (2) Where there is none, the best grid
+    point farther than ``radius`` if its $f$ is within ``near`` of the mode's: a basin narrower
+    than the grid's spacing can lie between grid points and make no grid local minimum of its
+    own, but it lowers $f$ at the grid points beside it, so a far point almost as good as the
+    mode is worth a fit (at S/N 10 about 2% of the galaxies have one; most such fits return
+    to the mode).
 
     Args:
         f_grid: ``(m,)`` the objective at the grid points (other parameters at the mode;
@@ -97,10 +128,11 @@ def rival_basin(f_grid: jax.Array, f_mode: jax.Array, e_mode: jax.Array, grid: S
         e_mode: ``(d,)`` the mode's ellipticity.
         grid: the grid (:func:`screen_grid`).
         radius: grid points within this distance of ``e_mode`` are the mode's own basin.
+        near: the gap under which rule (2) applies.
 
     Returns:
-        ScreenResult: $\Delta = \min f_\text{grid} - f(\hat e)$ over the strict local minima
-        farther than ``radius`` from $\hat e$ (``inf`` if there are none), and that point.
+        ScreenResult: $\Delta = f_\text{grid} - f(\hat e)$ at the point chosen (``inf`` if
+        neither rule finds one), and that point.
     """
     f = jnp.where(jnp.isfinite(f_grid), f_grid, jnp.inf)
     padded = jnp.concatenate([f, jnp.full((1,), jnp.inf, f.dtype)])
@@ -108,6 +140,11 @@ def rival_basin(f_grid: jax.Array, f_mode: jax.Array, e_mode: jax.Array, grid: S
     far = jnp.linalg.norm(jnp.asarray(grid.points) - e_mode, axis=-1) > radius
     score = jnp.where(local_min & far & jnp.isfinite(f), f, jnp.inf)
     j = jnp.argmin(score)
-    gap = jnp.where(jnp.isfinite(score[j]), score[j] - f_mode, jnp.inf)
-    point = jnp.where(jnp.isfinite(score[j]), jnp.asarray(grid.points)[j], e_mode)
+    any_far = jnp.where(far, f, jnp.inf)
+    k = jnp.argmin(any_far)
+    use_near = ~jnp.isfinite(score[j]) & (any_far[k] - f_mode < near)
+    i = jnp.where(use_near, k, j)
+    found = jnp.isfinite(score[j]) | use_near
+    gap = jnp.where(found, f[i] - f_mode, jnp.inf)
+    point = jnp.where(found, jnp.asarray(grid.points)[i], e_mode)
     return ScreenResult(gap, point)
