@@ -63,6 +63,7 @@ nav:
       - api/index.md
       - api/render.md
       - api/profiles.md
+      - api/psf.md
       - api/distributions.md
       - api/models.md
       - api/inputs.md

@@ -7,7 +7,7 @@ Importing the package changes no global JAX setting. Derivative-based results ne
 call ``jax.config.update("jax_enable_x64", True)`` first.
 """
 
-from . import bias, distributions, errors, expansion, fit, hierarchical, models, posterior, profiles, render, shear, sims
+from . import bias, distributions, errors, expansion, fit, hierarchical, models, posterior, profiles, psf, render, shear, sims
 from .bias import (
     MultivariateSecondOrder,
     SecondOrderTerms,
@@ -51,6 +51,7 @@ __all__ = [
     "models",
     "posterior",
     "profiles",
+    "psf",
     "Mixture",
     "PSFMixture",
     "profile_mixture",

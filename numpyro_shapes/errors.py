@@ -18,6 +18,7 @@ __all__ = [
     "ShapesValueError",
     "ShapesShapeError",
     "ShapesPrecisionError",
+    "PSFFitWarning",
     "is_concrete",
     "require_x64",
     "check_finite",
@@ -42,6 +43,12 @@ class ShapesShapeError(ShapesValueError):
 
 class ShapesPrecisionError(ShapesError, RuntimeError):
     """A float64-only computation was asked for while JAX runs in float32."""
+
+
+class PSFFitWarning(UserWarning):
+    """A PSF mixture fitted to an image (:func:`~numpyro_shapes.psf.fit_psf_image`) misses it by
+    more than the residual limit, or its optimiser did not converge: the result is returned,
+    with its ``residual`` and ``converged``, for the caller to flag."""
 
 
 def is_concrete(*xs: Any) -> bool:

@@ -46,7 +46,17 @@ from .errors import (
     check_positive,
     is_concrete,
 )
-from .profiles import Mixture, check_sersic_n, mixture_flux_from_peak, mixture_image, mixture_quad_orders, profile_mixture
+from .profiles import (
+    Mixture,
+    PSFMixture,
+    check_sersic_n,
+    half_light_radius_of_paper_gaussian,
+    mixture_flux_from_peak,
+    mixture_image,
+    mixture_quad_orders,
+    profile_mixture,
+)
+from .psf import _check_psf
 from .render import DEFAULT_QUAD_ORDER, flux_from_peak, gaussian_image, quad_order_for
 
 __all__ = ["galaxy_model", "pixel_noise", "render_mean", "FREE_CHOICES"]
@@ -67,6 +77,7 @@ def render_mean(
     quad_order: int | tuple[int, ...] = DEFAULT_QUAD_ORDER,
     render_dtype: str | None = None,
     mixture: Mixture | None = None,
+    psf: PSFMixture | None = None,
 ) -> jax.Array:
     """Model image for any batch of galaxies (broadcast over leading axes).
 
@@ -85,6 +96,11 @@ def render_mean(
             :class:`~numpyro_shapes.profiles.Mixture` rendered by
             :func:`~numpyro_shapes.profiles.mixture_image` (``size`` = half-light radius,
             ``psf_sigma`` a Gaussian PSF; ``quad_order`` may then be one per component).
+        psf: ``None`` or a :class:`~numpyro_shapes.profiles.PSFMixture` (instead of
+            ``psf_sigma``): the galaxy is rendered by :func:`~numpyro_shapes.profiles.mixture_image`
+            with it, the paper's Gaussian (``mixture=None``) as
+            ``profile_mixture("gauss")`` at its half-light radius
+            (:func:`~numpyro_shapes.profiles.half_light_radius_of_paper_gaussian`).
 
     Returns:
         ``(..., ny, nx)`` pixel-integrated model images.
@@ -93,6 +109,15 @@ def render_mean(
     c0 = jnp.array([0.5 * nx * pixel_scale, 0.5 * ny * pixel_scale])
 
     def one(e_, s_, f_, c_):
+        if psf is not None:
+            if mixture is None:  # the paper's Gaussian, in the half-light convention
+                mix, hlr = profile_mixture("gauss"), half_light_radius_of_paper_gaussian(e_, s_)
+            else:
+                mix, hlr = mixture, s_
+            return mixture_image(
+                e_, hlr, f_, mix, shape=(ny, nx), center=c0 + c_, psf=psf,
+                pixel_scale=pixel_scale, quad_order=quad_order, compute_dtype=render_dtype,
+            )
         if mixture is not None:
             return mixture_image(
                 e_, s_, f_, mixture, shape=(ny, nx), center=c0 + c_, psf=psf_sigma,
@@ -166,6 +191,7 @@ def galaxy_model(
     peak: float | None = None,
     centroid: jax.Array | Distribution | None = None,
     psf_sigma: float | None = None,
+    psf: PSFMixture | None = None,
     pixel_scale: float = 1.0,
     mask: jax.Array | None = None,
     quad_order: int | tuple[int, ...] | None = None,
@@ -208,6 +234,12 @@ def galaxy_model(
         centroid: offset ``(dx, dy)`` from the stamp centre (fixed; default ``(0, 0)``) or
             a Distribution with event shape ``(2,)`` (site ``centroid``).
         psf_sigma: Gaussian PSF width, or ``None``.
+        psf: a Gaussian-mixture PSF (:class:`~numpyro_shapes.profiles.PSFMixture`, e.g. from
+            :func:`~numpyro_shapes.psf.fit_psf_image` or :func:`~numpyro_shapes.psf.moffat_psf`),
+            instead of ``psf_sigma``: the galaxy of any ``profile`` is convolved with it and
+            rendered by :func:`~numpyro_shapes.profiles.mixture_image` (``"gauss"`` as the
+            paper's Gaussian of scale length ``size``, at its half-light radius). Its offsets
+            shift the galaxy (a fitted star's centroid: :func:`~numpyro_shapes.psf.centred_psf`).
         pixel_scale: pixel size (in the units of ``size`` and ``centroid``).
         mask: boolean map broadcasting to the image (batch), ``True`` where a pixel is used
             (default all). Per-galaxy masks of a batch are best given to
@@ -232,7 +264,8 @@ def galaxy_model(
 
     Raises:
         ShapesValueError: bad ``free``, both/neither of ``flux``/``peak``, ``noise_sigma``
-            not > 0, a NaN pixel, a fixed ``|e| >= 1``, ``size <= 0``, ``flux <= 0`` or ``peak <= 0``.
+            not > 0, a NaN pixel, a fixed ``|e| >= 1``, ``size <= 0``, ``flux <= 0`` or ``peak <= 0``;
+            both ``psf`` and ``psf_sigma``, or a ``psf`` that is not a ``PSFMixture``.
         ShapesShapeError: image not 2-D/3-D, or ``noise_sigma``/``mask`` not broadcasting to
             the stamp.
     """
@@ -243,11 +276,17 @@ def galaxy_model(
             "give exactly one of flux (total flux S_T, held fixed) and peak (peak surface "
             f"brightness I0, flux follows e); got flux={flux!r}, peak={peak!r}"
         )
+    if psf is not None:
+        if psf_sigma is not None:
+            raise ShapesValueError(
+                f"give psf (a PSFMixture) or psf_sigma (a Gaussian PSF width), not both; got psf_sigma={psf_sigma!r}"
+            )
+        _check_psf("psf", psf)
     shape = _stamp_shape(image, noise_sigma, shape)
     _validate(image, noise_sigma, shape, mask, e_fixed, size, flux, peak, psf_sigma, pixel_scale)
     mixture = _profile_mixture(profile, sersic_n)
     if quad_order is None:
-        quad_order = _default_quad_order(size, psf_sigma, pixel_scale, mixture)
+        quad_order = _default_quad_order(size, psf_sigma, pixel_scale, mixture, psf)
 
     # --- ellipticity -------------------------------------------------------------------
     if free == "e":
@@ -284,7 +323,7 @@ def galaxy_model(
         jnp.broadcast_to(s_t, batch),
         jnp.broadcast_to(xc, batch + (2,)),
         shape=shape, psf_sigma=psf_sigma, pixel_scale=pixel_scale, quad_order=quad_order,
-        render_dtype=render_dtype, mixture=mixture,
+        render_dtype=render_dtype, mixture=mixture, psf=psf,
     )
 
     # --- observation -------------------------------------------------------------------
@@ -364,13 +403,19 @@ def _profile_mixture(profile, sersic_n) -> Mixture | None:
     return profile_mixture(profile, sersic_n)
 
 
-def _default_quad_order(size, psf_sigma, pixel_scale, mixture=None) -> int | tuple[int, ...]:
+def _default_quad_order(size, psf_sigma, pixel_scale, mixture=None, psf=None) -> int | tuple[int, ...]:
     """Nodes enough for every |e| <= 0.95 at a fixed, concrete size (per component for a
-    mixture); else the default."""
-    if isinstance(size, Distribution) or not is_concrete(size, psf_sigma):
+    mixture, or per galaxy x PSF component with a ``PSFMixture``); else the default."""
+    if isinstance(size, Distribution) or not is_concrete(size, psf_sigma, psf):
         return DEFAULT_QUAD_ORDER
     worst = np.array([[0.95, 0.0], [0.0, 0.95], [0.95 / np.sqrt(2.0), 0.95 / np.sqrt(2.0)]])
     sizes = np.broadcast_to(np.min(np.asarray(size, float)), (3,))
+    if psf is not None:
+        if mixture is None:  # the paper's Gaussian, rendered at its half-light radius
+            mixture, sizes = profile_mixture("gauss"), sizes * np.sqrt(np.log(2.0)) * (1.0 - 0.95**2) ** 0.25
+        if not is_concrete(mixture):
+            return DEFAULT_QUAD_ORDER
+        return mixture_quad_orders(worst, sizes, mixture, psf, pixel_scale=pixel_scale)
     if mixture is not None:
         if not is_concrete(mixture):
             return DEFAULT_QUAD_ORDER
