@@ -473,7 +473,9 @@ def _resolve_rivals(out: FastFit, spec, fast: FastSettings, screen_gap: float, i
     start (the full fast pass with twice its iterations, judged); a second fit that ends
     unconverged goes on once more from its end point. The second mode replaces the first where it converged
     with a higher log density; where both converged at distinct modes of equal density (to
-    ``1e-9`` relative), or the second fit did not converge, the row is flagged ``MULTIMODAL``.
+    ``1e-9`` relative), or the second fit did not converge, the row is flagged ``MULTIMODAL``,
+    except where the second fit ran into the edge of the support (``ON_BOUNDARY``) below the
+    first mode's density: that direction holds no higher mode, and the first mode stands.
 
     Returns:
         ``(out, unresolved)``: the updated result and the rows whose second fit did not converge
@@ -492,7 +494,11 @@ def _resolve_rivals(out: FastFit, spec, fast: FastSettings, screen_gap: float, i
         on = _fit_from(np.asarray(got.fit.flat)[more], cand[more], fast, images, sig, per_gal, model, model_kwargs, batch_size)
         got = _set_rows(got, more, on)
     lp2 = np.asarray(got.fit.log_density)
-    conv2 = np.asarray(got.fit.status) == FitStatus.CONVERGED
+    status2 = np.asarray(got.fit.status)
+    conv2 = status2 == FitStatus.CONVERGED
+    # a second fit that ran into the edge of the support below the first mode's density found
+    # no higher mode that way: the first mode stands (only an edge above it impugns the mode)
+    edge_below = (status2 == FitStatus.ON_BOUNDARY) & (lp2 < lp1 - tie_tol)
     e_name = next(k for k in spec.names if k in ELLIPTICITY_SITES)
     e1 = np.asarray(out.fit.params[e_name])[cand].reshape(cand.size, -1)
     e2 = np.asarray(got.fit.params[e_name]).reshape(cand.size, -1)
@@ -500,11 +506,12 @@ def _resolve_rivals(out: FastFit, spec, fast: FastSettings, screen_gap: float, i
     higher = conv2 & (lp2 > lp1 + tie_tol)
     tie = conv2 & distinct & (np.abs(lp2 - lp1) <= tie_tol)
     out = _set_rows(out, cand[higher], jax.tree_util.tree_map(lambda a: np.asarray(a)[higher], got))
-    flag = cand[tie | ~conv2]
+    unsettled = ~conv2 & ~edge_below
+    flag = cand[tie | unsettled]
     status = np.array(out.fit.status)
     status[flag] = FitStatus.MULTIMODAL
     out = out._replace(fit=out.fit._replace(status=status))
-    return out, cand[~conv2]
+    return out, cand[unsettled]
 
 
 def _auto_coarse(spec: str, model: Callable, model_kwargs: dict, method: str, exact_steps: Any) -> dict | None:
