@@ -119,6 +119,8 @@ SMOKE = (
     "tests/test_catalogue.py::test_killed_run_resumes_without_redoing_chunks",
     "tests/test_inputs.py::test_masked_array_and_weight_map_are_the_explicit_mask",
     "tests/test_inputs.py::test_a_stamp_without_information_about_e_is_flagged",
+    "tests/test_psf.py::test_fit_recovers_a_sum_of_elliptical_gaussians",
+    "tests/test_psf.py::test_galaxy_model_with_a_psf_mixture_is_mixture_image",
 )
 
 
