@@ -103,9 +103,9 @@ def fit_map(
             candidate grid, NumPyro BFGS from the best ``n_starts``, Newton polish and the edge
             probe, for any model. ``"fast"``: two starts (moments, round), ``iterations``
             Levenberg–Marquardt steps on forward-mode Jacobians (the last ``exact_steps`` with
-            the exact Hessian), the same diagnosis, the global-mode screen (``screen_gap``) and
-            the edge probe of its converged modes, and the robust path for every galaxy it
-            leaves unconverged (``fallback``); a typed error for a model it cannot take.
+            the exact Hessian), the same diagnosis (no edge probe), the global-mode screen
+            (``screen_gap``), and the robust path for every galaxy it leaves unconverged
+            (``fallback``); a typed error for a model it cannot take.
             ``benchmarks/bench_global.py`` compares the two against an independent global
             search (``docs/api/fit.md``).
         iterations: steps of ``method="fast"`` (default 8 for up to two free parameters,
