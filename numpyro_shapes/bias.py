@@ -58,7 +58,6 @@ paper's printed forms differ, are on the Derivations page.
 
 from __future__ import annotations
 
-import inspect
 import re
 from typing import Any, Callable, NamedTuple
 
@@ -76,7 +75,7 @@ from ._xla import jit
 from .distributions import UniformDisk
 from .expansion import SPAN_ORDER, expected_mode_series, n_distinct_multi_indices
 from .errors import ShapesValueError, check_integer, check_positive, require_x64
-from .fit import MapFit, _fit_with, _freeze, _Ref, _split_distributions, fit_map, gaussian_observation, map_chunks
+from .fit import MapFit, _fit_with, _freeze, _Ref, _split_distributions, gaussian_observation, map_chunks
 from .fit.api import _model_kwargs
 from .models import FREE_CHOICES
 from .render import gaussian_continuum
@@ -995,11 +994,8 @@ def fit_and_correct(model: Callable, images: jax.Array, *, noise_sigma: jax.Arra
         as :func:`~numpyro_shapes.fit.fit_map` and :func:`correct`.
     """
     require_x64("fit_and_correct")
-    if kwargs.get("method", inspect.signature(fit_map).parameters["method"].default) == "robust":
-        fit = fit_map(model, images, noise_sigma=noise_sigma, **kwargs)
-        return fit, correct(fit, order=1)
     fit, extra, fast_rows = _fit_with(_first_order_at_mode, model, images, noise_sigma=noise_sigma, **kwargs)
-    if extra is None:  # method="auto" chose the robust path
+    if extra is None:  # the robust path fitted every row
         return fit, correct(fit, order=1)
     b, p = extra
     b, p = np.array(b), np.array(p)

@@ -298,7 +298,7 @@ def _fit_map(at_mode, model, images, noise_sigma, model_kwargs, opts: FitOptions
 
     Returns:
         FitRun: ``(fit, extra, fast_rows)``: ``extra`` is ``at_mode``'s output per galaxy
-        (``None`` without it) and ``fast_rows`` the ``(n,)`` mask of rows whose result (and
+        (``None`` without it, and where the robust path fitted every row) and ``fast_rows`` the ``(n,)`` mask of rows whose result (and
         ``extra``) is the fast path's; the others were refitted by the robust fallback and
         their ``extra`` is not theirs.
     """
@@ -306,10 +306,6 @@ def _fit_map(at_mode, model, images, noise_sigma, model_kwargs, opts: FitOptions
     method, exact_steps, iterations, coarse_kwargs = opts.method, opts.exact_steps, opts.iterations, opts.coarse_kwargs
     if method not in ("auto", "robust", "fast"):
         raise ShapesValueError(f"method must be 'auto', 'fast' or 'robust', got {method!r}")
-    if isinstance(coarse_kwargs, str) and method != "auto":
-        coarse_kwargs = _auto_coarse(coarse_kwargs, model, model_kwargs, method, exact_steps)
-    if coarse_kwargs and method == "robust":
-        raise ShapesValueError("coarse_kwargs applies to method='fast' only")
     if iterations is not None and (int(iterations) < 1 or not 0 <= int(exact_steps) <= int(iterations)):
         raise ShapesValueError(f"need iterations >= 1 and 0 <= exact_steps <= iterations, got {iterations!r}, {exact_steps!r}")
     if opts.nan_policy not in ("raise", "flag"):
@@ -325,13 +321,15 @@ def _fit_map(at_mode, model, images, noise_sigma, model_kwargs, opts: FitOptions
     image0 = jax.device_put(np.asarray(images)[0])
     sig0 = jax.device_put(np.asarray(sig)[0]) if per_gal else sig
     spec = _spec_of(model, model_kwargs, image0, sig0, key)
+    refusal = None
     if method == "auto":  # the fast path wherever it can take the model
-        method = "robust" if _fast_refusal(model, model_kwargs, image0, sig0, key) is not None else "fast"
-        if isinstance(coarse_kwargs, str):
-            coarse_kwargs = _auto_coarse(coarse_kwargs, model, model_kwargs, method, exact_steps)
-        if coarse_kwargs and method != "fast":
-            raise ShapesValueError(f"coarse_kwargs applies to the fast path only, which cannot take this model: "
-                                   f"{_fast_refusal(model, model_kwargs, image0, sig0, key)}")
+        refusal = _fast_refusal(model, model_kwargs, image0, sig0, key)
+        method = "fast" if refusal is None else "robust"
+    if isinstance(coarse_kwargs, str):
+        coarse_kwargs = _auto_coarse(coarse_kwargs, model, model_kwargs, method, exact_steps)
+    if coarse_kwargs and method == "robust":
+        raise ShapesValueError("coarse_kwargs applies to method='fast' only" if refusal is None else
+                               f"coarse_kwargs applies to the fast path only, which cannot take this model: {refusal}")
     if isinstance(batch_size, str):
         batch_size = auto_batch_size(len(spec.flat_names), ny * nx)
     few = len(spec.flat_names) <= 2
@@ -397,8 +395,6 @@ def _fit_map(at_mode, model, images, noise_sigma, model_kwargs, opts: FitOptions
                                                          host_sig if per_gal else sig, per_gal, model, model_kwargs,
                                                          min(int(batch_size), _REFIT_CHUNK))
     else:
-        if at_mode is not None and opts.method != "auto":
-            raise ShapesValueError("at_mode needs method='fast'")
         out = _run_chunks(_runner(model, model_kwargs, robust, per_gal), images, sig, per_gal, int(batch_size))
         extra, fast_rows = None, np.zeros(n, bool)
     out = _flag_low_information(out, spec)
