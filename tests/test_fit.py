@@ -306,11 +306,17 @@ def test_quick_pass_refits_what_it_leaves_unconverged():
     """quick=(4, 2) leaves some nu=10 MAP stamps unconverged; exactly those are refitted with the
     full schedule (n_iter = 8) and equal the single-pass fit there, and the rest are converged by
     the same test (lambda^2 < tol) and agree with the single pass to that tolerance."""
+    from numpyro_shapes import fit as fit_mod
+
     n = 64
     st = sims.noisy_stamps(jax.random.PRNGKey(3), jnp.tile(E_REF, (n, 1)), snr=10.0)
     kw = dict(noise_sigma=st.noise_sigma, flux=FLUX, prior=EllipticityPrior(0.3), method="fast", fallback=False)
     one = fit_map(galaxy_model, st.image, quick=None, **kw)
+    n_runners, n_warm = len(fit_mod._RUNNERS), len(fit_mod._WARM)
     two = fit_map(galaxy_model, st.image, quick=(4, 2), **kw)
+    # the quick pass, its refit pass and the screen's second fits ran the single pass's program
+    # (their schedules are its arguments, and below 256 stamps every chunk has the first's length)
+    assert (len(fit_mod._RUNNERS), len(fit_mod._WARM)) == (n_runners, n_warm)
     nit = np.asarray(two.n_iter)
     quick_rows, refit_rows = nit == 4, nit == 8
     assert np.all(quick_rows | refit_rows) and 0 < refit_rows.sum() < n // 2, np.bincount(nit)

@@ -14,7 +14,7 @@ import numpy as np
 from ..errors import ShapesShapeError, ShapesValueError, check_image, check_integer, check_noise_sigma, require_x64
 from ..inputs import as_stamps
 from .contract import canonical_model
-from .chunks import _FALLBACK_CHUNK, _REFIT_CHUNK, _run_chunks, _set_rows, auto_batch_size
+from .chunks import _FALLBACK_CHUNK, _REFIT_CHUNK, _run_chunks, _set_rows, auto_batch_size, chunk_size
 from .fast import FastFit, FastSettings
 from .problem import _spec_of
 from .results import ELLIPTICITY_SITES, FitStatus, MapFit, _site_index
@@ -368,18 +368,24 @@ def _fit_map(at_mode, model, images, noise_sigma, model_kwargs, opts: FitOptions
         # Rows are gathered and scattered on the host: jnp's ``images[rows]`` and ``.at[rows].set``
         # would compile a small program for every new count of rows left to refit.
         host_images, host_sig = np.asarray(images), (np.asarray(sig) if per_gal else None)
+        # Refits run in chunks of one fixed length, whatever the count of rows (one compilation),
+        # no longer than the first pass's own: below _REFIT_CHUNK stamps every pass (and the
+        # screen's second fits) runs the first pass's compiled program, its plan an argument.
+        refit_bs = min(int(batch_size), _REFIT_CHUNK, chunk_size(n, int(batch_size)))
+        no_starts = np.zeros((n, len(spec.flat_names)))  # the starts argument of a pass with none given
         for settings_k in passes:  # each pass refits, from its starts, what the last left unconverged
             refit = out is not None  # fixed-length chunks: one compilation however many rows come back
             imgs, sub = (host_images[rows], host_sig[rows] if per_gal else sig) if refit else (images, sig)
-            bs = min(int(batch_size), _REFIT_CHUNK) if refit else int(batch_size)
-            got = _run_chunks(_runner(model, model_kwargs, settings_k, per_gal), imgs, sub, per_gal, bs, exact=refit)
+            bs = refit_bs if refit else int(batch_size)
+            got = _run_chunks(_runner(model, model_kwargs, settings_k, per_gal), imgs, sub, per_gal, bs, exact=refit,
+                              rows=(no_starts[rows],))
             out = got if out is None else _set_rows(out, rows, got)
             rows = rows[np.asarray(got.fit.status) != FitStatus.CONVERGED]
             if not rows.size:
                 break
         if screen is not None:
             out, unresolved = _resolve_rivals(out, spec, fast, screen_gap, host_images, host_sig if per_gal else sig, per_gal,
-                                              model, model_kwargs, min(int(batch_size), _REFIT_CHUNK))
+                                              model, model_kwargs, refit_bs)
             rows = np.union1d(rows, unresolved)
         out, extra = out.fit, out.at_mode
         fast_rows = np.ones(n, bool)
@@ -392,8 +398,7 @@ def _fit_map(at_mode, model, images, noise_sigma, model_kwargs, opts: FitOptions
             fast_rows[redo] = False
             if screen is not None:  # the robust path's modes get the same screen
                 out, extra, fast_rows = _screen_fallback(out, extra, again, redo, fast_rows, spec, fast, screen_gap, host_images,
-                                                         host_sig if per_gal else sig, per_gal, model, model_kwargs,
-                                                         min(int(batch_size), _REFIT_CHUNK))
+                                                         host_sig if per_gal else sig, per_gal, model, model_kwargs, refit_bs)
     else:
         out = _run_chunks(_runner(model, model_kwargs, robust, per_gal), images, sig, per_gal, int(batch_size))
         extra, fast_rows = None, np.zeros(n, bool)

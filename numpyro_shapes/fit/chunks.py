@@ -155,14 +155,19 @@ def _set_rows(out, rows: np.ndarray, new):
 class Runner(NamedTuple):
     """A compiled fit of a chunk, ``run(images, sig)``: ``program(images, sig, traced)`` with the
     Distribution arguments ``traced`` passed as pytrees, and the cache ``key`` of ``program``
-    (:func:`_run_chunks` marks ``(key, chunk shape)`` warm once traced)."""
+    (:func:`_run_chunks` marks ``(key, chunk shape)`` warm once traced). A fast pass also has
+    its ``plan`` (:class:`~numpyro_shapes.fit.fast.FastPlan`, passed unbatched) and takes one
+    row argument, the ``(n, k)`` starts, zeros where the plan gives none."""
 
     key: tuple
     program: Callable
     traced: dict
+    plan: tuple | None = None
 
     def __call__(self, images, sig, *rows):
-        return self.program(images, sig, self.traced, *rows)
+        if self.plan is None:
+            return self.program(images, sig, self.traced, *rows)
+        return self.program(images, sig, self.traced, self.plan, *rows)
 
 
 #: Runner calls already traced and compiled: (runner key, chunk length, argument shapes).

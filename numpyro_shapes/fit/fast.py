@@ -9,6 +9,7 @@ from typing import Any, Callable, NamedTuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 from jax.flatten_util import ravel_pytree
 from numpyro import handlers
 from numpyro.distributions import biject_to
@@ -22,7 +23,11 @@ from .status import _information, _status
 
 
 class FastSettings(NamedTuple):
-    """The static settings of one pass of the fast path (:func:`_fit_one_fast`)."""
+    """The settings of one pass of the fast path (:func:`_fit_one_fast`). The four fields of
+    :class:`FastPlan` (``iterations``, ``exact_steps``, ``judge_last``, ``given_start``) reach
+    the compiled program as arguments (:func:`split_plan`), so every pass of one
+    :func:`~numpyro_shapes.fit.fit_map` call (quick, full, the screen's second fits) runs one
+    compiled program; the others are part of its compilation key."""
 
     key: jax.Array  # seeds the median initialisation of non-ellipticity sites
     iterations: int  # steps in all
@@ -38,6 +43,27 @@ class FastSettings(NamedTuple):
 
 #: ``best_start`` of a fit started from the screen's rival grid point (0, 1: moments, round).
 RIVAL_START = 2
+
+
+class FastPlan(NamedTuple):
+    """The dynamic settings of one pass: arguments of the compiled program (unbatched scalars),
+    not part of its key. A loop with a traced trip count that is the same for every galaxy of a
+    ``vmap`` is one ``while`` loop, as ``lax.scan`` of a fixed length is."""
+
+    iterations: jax.Array  # int32: steps in all
+    exact_steps: jax.Array  # int32: the last steps, with the exact Hessian
+    judge_last: jax.Array  # bool: judge the last proposed step
+    given_start: jax.Array  # bool: start from ``x_start``
+
+
+def split_plan(opts: FastSettings) -> tuple[FastSettings, bool, FastPlan]:
+    """``(key settings, first_exact, plan)`` of a pass: its settings with the plan's fields
+    set to fixed values (the compiled program's key), whether its first step is an exact one
+    (``iterations == exact_steps``: a different program, static) and the :class:`FastPlan`."""
+    plan = FastPlan(np.asarray(opts.iterations, np.int32), np.asarray(opts.exact_steps, np.int32),
+                    np.asarray(bool(opts.judge_last)), np.asarray(bool(opts.given_start)))
+    first_exact = int(opts.iterations) == int(opts.exact_steps)
+    return opts._replace(iterations=0, exact_steps=0, judge_last=True, given_start=False), first_exact, plan
 
 
 class FastFit(NamedTuple):
@@ -85,7 +111,7 @@ def _no_worse(f_new, f_ref):
     return f_new <= f_ref + _F_SLACK * jnp.maximum(1.0, jnp.abs(f_ref))
 
 
-def _fit_one_fast(image, noise_sigma, x_start=None, *, model, kwargs, opts: FastSettings) -> FastFit:
+def _fit_one_fast(image, noise_sigma, x_start, plan: FastPlan, *, model, kwargs, opts: FastSettings, first_exact: bool = False) -> FastFit:
     r"""One galaxy: Levenberg–Marquardt (Gauss–Newton), then exact Newton steps.
 
     Objective $f(x) = \tfrac12\sum_p w_p\,[d_p - \mu_p(T(x))]^2 - \log p(T(x))$ with
@@ -97,7 +123,12 @@ def _fit_one_fast(image, noise_sigma, x_start=None, *, model, kwargs, opts: Fast
     ``jacfwd``), made positive by taking |eigenvalues|. The step
     $\delta = -(H + \lambda\,\mathrm{diag} H)^{-1}\nabla f$ is kept if $f$ decreased (judged
     on the next step's primal, so each step costs one linearisation) and $\lambda$ shrinks or
-    grows tenfold. Fixed length (``lax.scan``): no data-dependent loops under ``vmap``.
+    grows tenfold. Fixed length (the plan's counts, the same for every galaxy): no
+    data-dependent loops under ``vmap``.
+
+    The pass is ``plan`` (:class:`FastPlan`: traced, so the passes of a call share one
+    compilation); ``opts``'s own plan fields are not read. ``first_exact`` (static): the plan
+    has no Gauss–Newton step (``iterations == exact_steps``), so the first is exact.
 
     ``opts.coarse`` (``(name, value)`` pairs) overrides model arguments in the Gauss–Newton steps
     (e.g. a lower quadrature order of the renderer): $\mu$ there is a cheaper approximation
@@ -114,7 +145,7 @@ def _fit_one_fast(image, noise_sigma, x_start=None, *, model, kwargs, opts: Fast
     start is the one with the lower $f$ there (the same choice as comparing $f$ alone, without
     a separate render of each start).
 
-    ``opts.judge_last=False`` (the quick first pass of :func:`fit_map`): the last proposed step is
+    ``plan.judge_last=False`` (the quick first pass of :func:`fit_map`): the last proposed step is
     diagnosed directly, with no separate evaluation of $f$ to judge it; if it did not decrease
     $f$ the galaxy is reported ``MAX_ITERATIONS`` (and refitted by the caller), so a
     ``CONVERGED`` result is the same point the judged diagnosis would return.
@@ -128,20 +159,22 @@ def _fit_one_fast(image, noise_sigma, x_start=None, *, model, kwargs, opts: Fast
     at the returned mode, the objective on a grid of ellipticities with the other parameters at
     the mode, under the model with the ``opts.screen`` arguments (a cheaper renderer; the mode's
     $f$ it is compared with is evaluated the same way); its
-    gap and rival start come back in the :class:`FastFit`. ``opts.given_start`` (with
-    ``x_start``, ``(k,)`` in the model's parameters, flattened): the one start is ``x_start``
-    (``best_start`` is :data:`RIVAL_START`).
+    gap and rival start come back in the :class:`FastFit`. ``plan.given_start``: the one start
+    is ``x_start`` (``(k,)`` in the model's parameters, flattened; ``best_start`` is
+    :data:`RIVAL_START`); without it ``x_start`` is not read (any finite values).
     """
-    key, coarse, exact_steps, iterations = opts.key, opts.coarse, opts.exact_steps, opts.iterations
+    key, coarse = opts.key, opts.coarse
+    iterations, exact_steps, judge_last, given_start = (jnp.asarray(v) for v in plan)
     sites = _latent_sites(model, kwargs, image, noise_sigma, key)
     names = tuple(sorted(sites))
     transforms = {k: biject_to(sites[k]["fn"].support) for k in names}
     model_kw = dict(image=image, noise_sigma=noise_sigma, **kwargs)
     cands = _candidates(sites, image, (), 0, float(kwargs.get("pixel_scale", 1.0)))
     x_cands = _flat_inverse(transforms, names, {k: jnp.stack([c[k] for c in cands]) for k in names})
-    if opts.given_start:  # x_start: (k,) in the model's parameters, flattened
-        _, unravel_given = ravel_pytree({k: cands[0][k] for k in names})
-        x_cands = _flat_inverse(transforms, names, {k: v[None] for k, v in unravel_given(jnp.asarray(x_start, x_cands.dtype)).items()})
+    # a given start (x_start: (k,) in the model's parameters, flattened) is both candidates
+    _, unravel_given = ravel_pytree({k: cands[0][k] for k in names})
+    x_given = _flat_inverse(transforms, names, {k: v[None] for k, v in unravel_given(jnp.asarray(x_start, x_cands.dtype)).items()})
+    x_cands = jnp.where(given_start, jnp.broadcast_to(x_given, x_cands.shape), x_cands)
     _, unravel_x = ravel_pytree({k: transforms[k].inv(cands[0][k]) for k in names})
     _, unravel_t = ravel_pytree({k: cands[0][k] for k in names})
     d = image.ravel()
@@ -232,11 +265,11 @@ def _fit_one_fast(image, noise_sigma, x_start=None, *, model, kwargs, opts: Fast
         mean_fn = mean_x if exact else mean_gn
         curv_fn = mean_gn if (exact and coarse) else None  # the residual curvature from the cheaper model
 
-        def step(s, _):
-            return propose(judge(s, terms(mean_fn, lp_x, s.x_try, exact, curv_fn=curv_fn))), None
+        def step(_, s):
+            return propose(judge(s, terms(mean_fn, lp_x, s.x_try, exact, curv_fn=curv_fn)))
         return step
 
-    n_gn = max(iterations - exact_steps, 0)
+    n_gn = jnp.maximum(iterations - exact_steps, 0)
     if coarse:
         # starts: the moments estimate and the round galaxy; keep the better under the model itself
         f0 = jax.vmap(lambda xf: objective(mean_x, lp_x, xf))(x_cands)
@@ -245,7 +278,6 @@ def _fit_one_fast(image, noise_sigma, x_start=None, *, model, kwargs, opts: Fast
         state = _LMState(x_start, jnp.inf, jnp.zeros(k), eye, jnp.asarray(1e-3), x_start)
     else:
         # the first step's linearisation at both starts; keep the better (its f is the comparison)
-        first_exact = n_gn == 0
         t0 = jax.vmap(lambda xf: terms(mean_x, lp_x, xf, first_exact))(x_cands)
         best = jnp.argmin(t0.f)
         x_start = x_cands[best]
@@ -255,14 +287,14 @@ def _fit_one_fast(image, noise_sigma, x_start=None, *, model, kwargs, opts: Fast
             exact_steps = exact_steps - 1
         else:
             n_gn = n_gn - 1
-    if n_gn:
-        state, _ = jax.lax.scan(make_step(False), state, None, length=n_gn)
+    if not first_exact:
+        state = jax.lax.fori_loop(0, n_gn, make_step(False), state)
         if coarse:  # the accepted point's f under the model itself, so the exact steps compare like with like
+            # (with no Gauss-Newton step f_acc is then f at the start, where the first exact step is judged and kept)
             x_acc = state.x_acc
             f_exact = objective(mean_x, lp_x, x_acc)
             state = state._replace(f_acc=jnp.where(jnp.isfinite(f_exact), f_exact, jnp.inf))
-    if exact_steps:
-        state, _ = jax.lax.scan(make_step(True), state, None, length=exact_steps)
+    state = jax.lax.fori_loop(0, exact_steps, make_step(True), state)
     # The last proposed step is not yet judged: diagnose both end points in the model's
     # parameters and keep the better (exact Hessian for the status and the result), or, with
     # judge_last=False, the proposal alone (not CONVERGED unless it decreased f).
@@ -273,21 +305,19 @@ def _fit_one_fast(image, noise_sigma, x_start=None, *, model, kwargs, opts: Fast
     def improves(f_new):
         return jnp.isfinite(f_new) & _no_worse(f_new, state.f_acc)
 
-    if opts.judge_last:
-        t_acc = ravel_pytree(constrain(state.x_acc))[0]
-        f_t = objective(mean_t, lp_t, t_try)
-        theta_flat = jnp.where(improves(f_t), t_try, t_acc)
-    else:
-        theta_flat = t_try
+    t_acc = ravel_pytree(constrain(state.x_acc))[0]
+    # judged: f at the proposal (a cond on the unbatched flag: the quick pass skips the render)
+    f_t = jax.lax.cond(judge_last, lambda: objective(mean_t, lp_t, t_try), lambda: jnp.zeros((), t_try.dtype))
+    theta_flat = jnp.where(judge_last & ~improves(f_t), t_acc, t_try)
     at = terms(mean_t, lp_t, theta_flat, True, derivs=True)
     theta = unravel_t(theta_flat)
     diag = _status(theta, names, -at.f, -at.grad, at.curv, opts.tol, opts.boundary)
     status = diag.status
-    if not opts.judge_last:
-        status = jnp.where((status == FitStatus.CONVERGED) & ~improves(at.f), jnp.int32(FitStatus.MAX_ITERATIONS), status)
-    start = jnp.int32(RIVAL_START) if opts.given_start else best.astype(jnp.int32)
+    not_judged = ~judge_last & (status == FitStatus.CONVERGED) & ~improves(at.f)
+    status = jnp.where(not_judged, jnp.int32(FitStatus.MAX_ITERATIONS), status)
+    start = jnp.where(given_start, jnp.int32(RIVAL_START), best.astype(jnp.int32))
     info = _information(at.jac, at.mean, weight)
-    fit = GalaxyFit(theta, theta_flat, log_norm - at.f_raw, diag.grad_norm, diag.decrement, at.curv, jnp.int32(iterations),
+    fit = GalaxyFit(theta, theta_flat, log_norm - at.f_raw, diag.grad_norm, diag.decrement, at.curv, iterations.astype(jnp.int32),
                     start, status, info.s2n, info.fisher)
     extra = None if opts.at_mode is None else opts.at_mode(theta_flat, at.jac, at.hess_mu, weight, lp_t)
     e_names = [k for k in names if k in ELLIPTICITY_SITES]

@@ -24,7 +24,7 @@ import numpyro
 from .._xla import jit
 from ..errors import ShapesValueError
 from .chunks import _WARM, Runner
-from .fast import FastSettings, _fast_path_refusal, _fit_one_fast
+from .fast import FastSettings, _fast_path_refusal, _fit_one_fast, split_plan
 from .robust import RobustSettings, _robust_batch
 
 
@@ -94,10 +94,15 @@ _MAX_RUNNERS = 32
 def _runner(model: Callable, kwargs: dict, settings: RobustSettings | FastSettings, per_gal: bool) -> Runner:
     """A jitted, vmapped fit of a chunk, ``run(images, sig[, x_start])``, compiled once per model, static
     arguments and settings (cached on their values); Distribution arguments are traced. The
-    settings' type picks the path: :class:`RobustSettings` or :class:`FastSettings`."""
+    settings' type picks the path: :class:`RobustSettings` or :class:`FastSettings`. A fast
+    pass's :class:`~numpyro_shapes.fit.fast.FastPlan` is an argument of its program, not part
+    of the key (:func:`~numpyro_shapes.fit.fast.split_plan`): the passes of a call share it."""
     traced, static = _split_distributions(kwargs)
     method = "robust" if isinstance(settings, RobustSettings) else "fast"
-    key = (_Ref(model), _freeze(static), tuple(sorted(traced)), _freeze(settings), per_gal, method)
+    plan = None
+    if method == "fast":  # every pass of a call (quick, full, second fits) runs one program
+        settings, first_exact, plan = split_plan(settings)
+    key = (_Ref(model), _freeze(static), tuple(sorted(traced)), _freeze(settings), per_gal, method) + ((first_exact,) if plan else ())
     if key not in _RUNNERS:
         if method == "robust":
 
@@ -106,16 +111,16 @@ def _runner(model: Callable, kwargs: dict, settings: RobustSettings | FastSettin
 
         else:
 
-            def run(images, sig, dists, *starts):  # starts: ((n, k) x_start,) with settings.given_start
-                one = partial(_fit_one_fast, model=model, kwargs={**static, **dists}, opts=settings)
-                return jax.vmap(one, in_axes=(0, 0 if per_gal else None) + (0,) * len(starts))(images, sig, *starts)
+            def run(images, sig, dists, plan, starts):  # starts: (n, k), read where plan.given_start
+                one = partial(_fit_one_fast, plan=plan, model=model, kwargs={**static, **dists}, opts=settings, first_exact=first_exact)
+                return jax.vmap(one, in_axes=(0, 0 if per_gal else None, 0))(images, sig, starts)
 
         if len(_RUNNERS) >= _MAX_RUNNERS:
             old = next(iter(_RUNNERS))
             _RUNNERS.pop(old)
             _WARM.difference_update({w for w in _WARM if w[0] == old})  # a new jit object traces again
         _RUNNERS[key] = jit(run)
-    return Runner(key, _RUNNERS[key], traced)
+    return Runner(key, _RUNNERS[key], traced, plan)
 
 
 #: :func:`_check_fixed_scale`'s verdicts by (model, arguments, stamp shape, noise shape).
