@@ -621,8 +621,24 @@ def _cov_width(cxx, cyy, cxy) -> float:
 def quad_order_for_cov(cov: jax.Array, *, pixel_scale: float = 1.0) -> int:
     """Gauss–Legendre nodes per pixel for a Gaussian of covariance ``cov`` (``(..., 2, 2)``,
     ordered (x, y), units of ``pixel_scale``; the narrowest decides): the rule of
-    :func:`quad_order_for`, ``ceil(1.5 / w) + 6`` capped at :data:`MAX_QUAD_ORDER`."""
+    :func:`quad_order_for`, ``ceil(1.5 / w) + 6`` capped at :data:`MAX_QUAD_ORDER`.
+
+    Raises:
+        ShapesShapeError: ``cov`` is not ``(..., 2, 2)``.
+        ShapesValueError: ``pixel_scale`` is not > 0, or a covariance is not finite and
+            symmetric positive definite ($C_{xx} > 0$, $\det C > 0$): a degenerate profile has
+            no width to choose an order from.
+    """
+    check_positive("pixel_scale", pixel_scale)
+    if np.ndim(cov) < 2 or np.shape(cov)[-2:] != (2, 2):
+        raise ShapesShapeError(f"cov must have shape (..., 2, 2), got {np.shape(cov)}")
+    check_finite("cov", cov)
     c = np.asarray(cov, float).reshape(-1, 2, 2) / float(pixel_scale) ** 2
+    det = c[:, 0, 0] * c[:, 1, 1] - c[:, 0, 1] * c[:, 1, 0]
+    bad = (c[:, 0, 1] != c[:, 1, 0]) | ~(c[:, 0, 0] > 0) | ~(det > 0)
+    if bad.any():
+        raise ShapesValueError(f"cov must be symmetric positive definite (C_xx > 0, det C > 0), got {c[bad][0].tolist()} "
+                               "(in pixel units)")
     w = _cov_width(c[:, 0, 0], c[:, 1, 1], c[:, 0, 1])
     return int(min(MAX_QUAD_ORDER, math.ceil(1.5 / w) + 6))
 

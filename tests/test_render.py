@@ -325,6 +325,24 @@ def test_quad_order_for_is_needed():
     assert quad_order_for(es, np.array([2.0, 0.5])) == quad_order_for(es[1], 0.5)
 
 
+def test_quad_order_for_cov_refuses_a_degenerate_covariance():
+    """A covariance with no width (zero, singular, NaN, wrong shape) is a typed error naming
+    ``cov``, not a ZeroDivisionError; a batch is judged by its worst member."""
+    from numpyro_shapes.errors import ShapesShapeError, ShapesValueError
+    from numpyro_shapes.render import quad_order_for_cov
+
+    assert quad_order_for_cov(np.eye(2)) == quad_order_for_cov(np.stack([np.eye(2), 4 * np.eye(2)]))
+    for bad in (np.zeros((2, 2)), np.ones((2, 2)), np.array([[1.0, 0.2], [0.0, 1.0]]), np.stack([np.eye(2), -np.eye(2)])):
+        with pytest.raises(ShapesValueError, match="cov must be symmetric positive definite"):
+            quad_order_for_cov(bad)
+    with pytest.raises(ShapesValueError, match="cov must be finite"):
+        quad_order_for_cov(np.array([[1.0, 0.0], [0.0, np.nan]]))
+    with pytest.raises(ShapesShapeError, match=r"cov must have shape \(\.\.\., 2, 2\)"):
+        quad_order_for_cov(np.eye(3))
+    with pytest.raises(ShapesValueError, match="pixel_scale"):
+        quad_order_for_cov(np.eye(2), pixel_scale=0.0)
+
+
 def test_default_quad_order_claim():
     """DEFAULT_QUAD_ORDER's comment: 16 nodes suffice for r = 1.2 px at any |e| <= 0.95 (1e-10
     of the peak).  Checked also on the wider range r in [1, 3] px, with and without PSF; the

@@ -93,13 +93,19 @@ def adaptive_moments(image: jax.Array, *, pixel_scale: float = 1.0, max_abs: flo
         qxx, qyy, qxy = sxx / safe - cx * cx, syy / safe - cy * cy, sxy / safe - cx * cy
         return tot, cx + 0.5 * nx, cy + 0.5 * ny, qxx, qyy, qxy
 
-    for _ in range(int(n_iter)):
+    def update(_, m):
+        mx, my, mxx, myy, mxy = m
         tot, cx, cy, qxx, qyy, qxy = weighted(mx, my, mxx, myy, mxy)
         qxx, qyy, qxy = 2.0 * qxx, 2.0 * qyy, 2.0 * qxy  # M <- 2 Q_W
         good = (tot > 0) & (jnp.abs(cx - 0.5 * nx) < 0.5 * nx) & (jnp.abs(cy - 0.5 * ny) < 0.5 * ny)
         good = good & (qxx > 0.25) & (qyy > 0.25) & (qxx < lim) & (qyy < lim) & (qxx * qyy - qxy * qxy > 1e-2 * qxx * qyy)
         good = good & jnp.isfinite(qxx + qyy + qxy + cx + cy)
-        mx, my, mxx, myy, mxy = (jnp.where(good, a, b) for a, b in ((cx, mx), (cy, my), (qxx, mxx), (qyy, myy), (qxy, mxy)))
+        return tuple(jnp.where(good, a, b) for a, b in ((cx, mx), (cy, my), (qxx, mxx), (qyy, myy), (qxy, mxy)))
+
+    # a loop, not n_iter unrolled copies: one copy of the update to trace and compile
+    dtype = jnp.result_type(image, float)
+    m0 = tuple(jnp.asarray(v, dtype) for v in (mx, my, mxx, myy, mxy))
+    mx, my, mxx, myy, mxy = jax.lax.fori_loop(0, int(n_iter), update, m0)
     flux = 2.0 * jnp.sum(weight(mx, my, mxx, myy, mxy) * image)
     cxx, cyy = jnp.maximum(mxx - 1.0 / 12.0, 1e-3), jnp.maximum(myy - 1.0 / 12.0, 1e-3)
     e = jnp.stack([cxx - cyy, 2.0 * mxy]) / (cxx + cyy)

@@ -106,12 +106,12 @@ def _runner(model: Callable, kwargs: dict, settings: RobustSettings | FastSettin
     if key not in _RUNNERS:
         if method == "robust":
 
-            def run(images, sig, dists):
+            def robust_fit(images, sig, dists):  # named: compilation logs say which program
                 return _robust_batch(images, sig, per_gal=per_gal, model=model, kwargs={**static, **dists}, opts=settings)
 
         else:
 
-            def run(images, sig, dists, plan, starts):  # starts: (n, k), read where plan.given_start
+            def fast_fit(images, sig, dists, plan, starts):  # starts: (n, k), read where plan.given_start
                 one = partial(_fit_one_fast, plan=plan, model=model, kwargs={**static, **dists}, opts=settings, first_exact=first_exact)
                 return jax.vmap(one, in_axes=(0, 0 if per_gal else None, 0))(images, sig, starts)
 
@@ -119,7 +119,7 @@ def _runner(model: Callable, kwargs: dict, settings: RobustSettings | FastSettin
             old = next(iter(_RUNNERS))
             _RUNNERS.pop(old)
             _WARM.difference_update({w for w in _WARM if w[0] == old})  # a new jit object traces again
-        _RUNNERS[key] = jit(run)
+        _RUNNERS[key] = jit(robust_fit if method == "robust" else fast_fit)
     return Runner(key, _RUNNERS[key], traced, plan)
 
 
