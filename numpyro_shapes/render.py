@@ -635,7 +635,9 @@ def quad_order_for_cov(cov: jax.Array, *, pixel_scale: float = 1.0) -> int:
     check_finite("cov", cov)
     c = np.asarray(cov, float).reshape(-1, 2, 2) / float(pixel_scale) ** 2
     det = c[:, 0, 0] * c[:, 1, 1] - c[:, 0, 1] * c[:, 1, 0]
-    bad = (c[:, 0, 1] != c[:, 1, 0]) | ~(c[:, 0, 0] > 0) | ~(det > 0)
+    # symmetric to rounding (a covariance built by matrix products differs in its last digits)
+    skew = np.abs(c[:, 0, 1] - c[:, 1, 0]) > 1e-12 * (np.abs(c[:, 0, 0]) + np.abs(c[:, 1, 1]))
+    bad = skew | ~(c[:, 0, 0] > 0) | ~(det > 0)
     if bad.any():
         raise ShapesValueError(f"cov must be symmetric positive definite (C_xx > 0, det C > 0), got {c[bad][0].tolist()} "
                                "(in pixel units)")

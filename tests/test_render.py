@@ -332,6 +332,8 @@ def test_quad_order_for_cov_refuses_a_degenerate_covariance():
     from numpyro_shapes.render import quad_order_for_cov
 
     assert quad_order_for_cov(np.eye(2)) == quad_order_for_cov(np.stack([np.eye(2), 4 * np.eye(2)]))
+    # symmetric to rounding is symmetric (covariances from matrix products)
+    assert quad_order_for_cov(np.array([[0.71, -0.03], [-0.03 * (1 + 2e-16), 0.58]])) == quad_order_for_cov(np.array([[0.71, -0.03], [-0.03, 0.58]]))
     for bad in (np.zeros((2, 2)), np.ones((2, 2)), np.array([[1.0, 0.2], [0.0, 1.0]]), np.stack([np.eye(2), -np.eye(2)])):
         with pytest.raises(ShapesValueError, match="cov must be symmetric positive definite"):
             quad_order_for_cov(bad)
