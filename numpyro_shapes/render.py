@@ -626,7 +626,7 @@ def quad_order_for_cov(cov: jax.Array, *, pixel_scale: float = 1.0) -> int:
     Raises:
         ShapesShapeError: ``cov`` is not ``(..., 2, 2)``.
         ShapesValueError: ``pixel_scale`` is not > 0, or a covariance is not finite and
-            symmetric positive definite ($C_{xx} > 0$, $\det C > 0$): a degenerate profile has
+            symmetric positive definite (C_xx > 0, det C > 0): a degenerate profile has
             no width to choose an order from.
     """
     check_positive("pixel_scale", pixel_scale)

@@ -248,3 +248,24 @@ def test_lapack_programs_execute_one_at_a_time_where_serialised(monkeypatch):
     finally:
         monkeypatch.undo()
         _xla.lapack_serialised.cache_clear()
+
+
+def test_every_source_file_compiles_without_warnings():
+    """No source file of the package, its tests, examples or benchmarks has an invalid escape
+    sequence (a DeprecationWarning on Python 3.11, a SyntaxWarning on 3.12, an error to come),
+    e.g. a LaTeX ``\\det`` in a docstring that is not raw."""
+    import pathlib
+    import warnings
+
+    root = pathlib.Path(__file__).resolve().parents[1]
+    files = [p for d in ("numpyro_shapes", "tests", "examples", "benchmarks", "tools") for p in (root / d).rglob("*.py")]
+    assert len(files) > 50
+    bad = []
+    for p in files:
+        with warnings.catch_warnings():
+            warnings.simplefilter("error")
+            try:
+                compile(p.read_text(encoding="utf-8"), str(p), "exec")
+            except (SyntaxError, Warning) as err:
+                bad.append(f"{p.relative_to(root)}: {err}")
+    assert not bad, bad

@@ -290,7 +290,6 @@ def _fit_one_fast(image, noise_sigma, x_start, plan: FastPlan, *, model, kwargs,
     if not first_exact:
         state = jax.lax.fori_loop(0, n_gn, make_step(False), state)
         if coarse:  # the accepted point's f under the model itself, so the exact steps compare like with like
-            # (with no Gauss-Newton step f_acc is then f at the start, where the first exact step is judged and kept)
             x_acc = state.x_acc
             f_exact = objective(mean_x, lp_x, x_acc)
             state = state._replace(f_acc=jnp.where(jnp.isfinite(f_exact), f_exact, jnp.inf))
