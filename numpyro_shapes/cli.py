@@ -68,6 +68,12 @@ def build_parser() -> argparse.ArgumentParser:
     bright.add_argument("--peak", type=float, default=None, help="fixed peak surface brightness I0; flux follows e (default 1)")
     bright.add_argument("--flux", type=float, default=None, help="fixed total flux instead of --peak")
     fp.add_argument("--method", choices=("fast", "robust"), default="fast", help="fit_map method (default fast, robust fallback)")
+    fp.add_argument("--profile", choices=("gauss", "exp", "dev", "sersic"), default="gauss",
+                    help="galaxy profile (default gauss, the paper's; --size is then the half-light radius)")
+    fp.add_argument("--sersic-n", type=float, default=None, help="Sersic index of --profile sersic")
+    fp.add_argument("--psf-sigma", type=float, default=None,
+                    help="Gaussian PSF width in pixels (default: the input's PSF image, fitted, if it has one; else none)")
+    fp.add_argument("--psf-components", type=int, default=None, help="Gaussians fitted to the input's PSF image (default 3)")
     fp.add_argument("--chunk-size", type=int, default=1024, help="objects per chunk: unit of work, resume and memory (default 1024)")
     fp.add_argument("--seed", type=int, default=0, help="seed of the fixed PRNG key (default 0)")
     where = fp.add_mutually_exclusive_group()
@@ -133,7 +139,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             summary = run_catalogue(
                 args.input, args.output, meta=args.meta, estimators=args.estimators, free=args.free,
                 sigma_e=args.sigma_e, size=args.size, peak=args.peak, flux=args.flux, method=args.method,
-                chunk_size=args.chunk_size, seed=args.seed, scheduler=args.scheduler, dask_workers=args.dask,
+                chunk_size=args.chunk_size, seed=args.seed, profile=args.profile, sersic_n=args.sersic_n,
+                psf_sigma=args.psf_sigma, psf_components=args.psf_components, scheduler=args.scheduler, dask_workers=args.dask,
                 resume=not args.no_resume, overwrite=args.overwrite, keep_parts=args.keep_parts,
                 parts_dir=args.parts_dir, compile_cache=cache, progress=False if args.no_progress else None,
             )
@@ -142,6 +149,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             return 2
         print(f"wrote {summary.output}: {summary.n_objects} objects in {summary.n_chunks} chunks "
               f"({summary.chunks_computed} computed, {summary.chunks_reused} reused) in {summary.wall_s:.1f} s")
+        if summary.psf_residual is not None:
+            print(f"  PSF: the input's PSF image fitted to {summary.psf_residual:.1e} of its peak")
         for est, counts in summary.status_counts.items():
             print(f"  {est}: " + ", ".join(f"{k} {v}" for k, v in counts.items() if v))
         return 0

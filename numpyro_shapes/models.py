@@ -57,7 +57,7 @@ from .profiles import (
     profile_mixture,
 )
 from .psf import _check_psf
-from .render import DEFAULT_QUAD_ORDER, flux_from_peak, gaussian_image, quad_order_for
+from .render import DEFAULT_QUAD_ORDER, flux_from_peak, gaussian_image, quad_order_for, quad_order_for_cov
 
 __all__ = ["galaxy_model", "pixel_noise", "render_mean", "FREE_CHOICES"]
 
@@ -247,8 +247,10 @@ def galaxy_model(
             ``noise_sigma`` (``inf`` where masked).
         quad_order: Gauss–Legendre nodes per pixel (static). Default: enough for every
             $|e| \le 0.95$ at the fixed ``size`` (see
-            :func:`~numpyro_shapes.render.quad_order_for`), or
-            :data:`~numpyro_shapes.render.DEFAULT_QUAD_ORDER` when ``size`` is latent.
+            :func:`~numpyro_shapes.render.quad_order_for`); when ``size`` is latent, enough for
+            every size through a ``psf`` mixture (each component's order from the PSF
+            component's narrowest width, which the galaxy only widens), else
+            :data:`~numpyro_shapes.render.DEFAULT_QUAD_ORDER`.
         render_dtype: floating type the renderer computes in (default: the parameters',
             float64). ``"float32"`` is a cheaper approximation (~1e-7 of the peak pixel) for
             the Gauss–Newton steps of a fit only:
@@ -403,9 +405,34 @@ def _profile_mixture(profile, sersic_n) -> Mixture | None:
     return profile_mixture(profile, sersic_n)
 
 
+def _psf_bounded_quad_orders(mixture, psf, pixel_scale) -> tuple[int, ...] | None:
+    r"""Orders for every size and ellipticity of the galaxy, from the PSF mixture alone.
+
+    Component $(k, j)$ of the convolved profile has covariance $C = G_k + P_j$ with $G_k$
+    positive semi-definite, so $C \succeq \lambda_{\min}(P_j)\,I$; the quadrature's
+    width measure (:func:`~numpyro_shapes.render.quad_order_for_cov`: the larger diagonal
+    and the sweep $\sqrt{\det C\,C_{qq}}/|C_{xy}|$) of $\lambda I + G$ is at least
+    $\sqrt\lambda$ for any $G \succeq 0$ (since $C_{xy}^2 = G_{xy}^2 \le G_{xx}G_{yy}$), so
+    the order of the circle $\lambda_{\min}(P_j)\,I$ suffices for every galaxy: a latent
+    size need not fall back to :data:`~numpyro_shapes.render.DEFAULT_QUAD_ORDER`. ``None``
+    when the PSF or the mixture is not concrete.
+    """
+    if mixture is None:
+        mixture = profile_mixture("gauss")
+    if not is_concrete(mixture, psf.covariances):
+        return None
+    lam = np.linalg.eigvalsh(np.asarray(psf.covariances, float)).min(axis=-1)
+    per_psf = [quad_order_for_cov(l * np.eye(2), pixel_scale=pixel_scale) for l in lam]
+    return tuple(per_psf) * int(np.shape(mixture.amplitudes)[0])
+
+
 def _default_quad_order(size, psf_sigma, pixel_scale, mixture=None, psf=None) -> int | tuple[int, ...]:
     """Nodes enough for every |e| <= 0.95 at a fixed, concrete size (per component for a
-    mixture, or per galaxy x PSF component with a ``PSFMixture``); else the default."""
+    mixture, or per galaxy x PSF component with a ``PSFMixture``); with a ``PSFMixture`` and
+    a latent size, enough for every size (:func:`_psf_bounded_quad_orders`); else the default."""
+    if psf is not None and (isinstance(size, Distribution) or not is_concrete(size)):
+        bounded = _psf_bounded_quad_orders(mixture, psf, pixel_scale)
+        return DEFAULT_QUAD_ORDER if bounded is None else bounded
     if isinstance(size, Distribution) or not is_concrete(size, psf_sigma, psf):
         return DEFAULT_QUAD_ORDER
     worst = np.array([[0.95, 0.0], [0.0, 0.95], [0.95 / np.sqrt(2.0), 0.95 / np.sqrt(2.0)]])

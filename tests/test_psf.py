@@ -27,6 +27,7 @@ import warnings
 import jax.numpy as jnp
 import numpy as np
 import pytest
+import numpyro.distributions as dist
 from numpyro import handlers
 
 import numpyro_shapes as ns
@@ -353,6 +354,26 @@ def _default_order(size, psf, profile):
     from numpyro_shapes.models import _default_quad_order
 
     return _default_quad_order(size, None, 1.0, profile_mixture(profile), psf)
+
+
+def test_latent_size_through_a_psf_mixture_takes_orders_from_the_psf():
+    """With a latent ``size`` the default orders come from the PSF components alone (the galaxy
+    only widens them): fewer nodes than ``DEFAULT_QUAD_ORDER``, and the image equal to 64 nodes
+    per pixel to 1e-13 of the peak from a point-like to a large galaxy, |e| up to 0.95, with an
+    elliptical PSF whose narrowest component is 0.42 px; the wrong bound (2 nodes) is not."""
+    psf = moffat_psf(3.5, 1.0, n_components=3, e=(0.1, 0.05))
+    order = _default_order(dist.LogNormal(0.0, 1.0), psf, "exp")
+    assert len(order) == 18 and max(order) < ns.render.DEFAULT_QUAD_ORDER
+    images = jax.jit(lambda e, s, q: mixture_image(e, s, 1.0, profile_mixture("exp"), shape=GALAXY, psf=psf, quad_order=q),
+                     static_argnums=2)
+    for size in (0.02, 0.5, 3.0):
+        for e in ([0.95, 0.0], [0.0, -0.95], [0.67, 0.67], [0.0, 0.0]):
+            ref = np.asarray(images(jnp.array(e), size, 64))
+            got = np.asarray(images(jnp.array(e), size, order))
+            np.testing.assert_allclose(got, ref, rtol=0, atol=1e-13 * ref.max())
+    e, size = jnp.array([0.95, 0.0]), 0.02
+    ref = np.asarray(images(e, size, 64))
+    assert np.max(np.abs(np.asarray(images(e, size, 2)) - ref)) > 1e-9 * ref.max()
 
 
 def test_galaxy_model_psf_errors():

@@ -21,7 +21,7 @@ import numpy as np
 from .._xla import jit
 from ..errors import require_x64
 from ..fit import FitStatus
-from .config import _STATUS_WIDTH, _STEM_ORDER, _STEMS, CatalogueConfig, _config_json, _flat_names
+from .config import _STATUS_WIDTH, _STEM_ORDER, _STEMS, CatalogueConfig, _config_json, _flat_names, psf_mixture
 from .sources import StampSource
 
 #: Fixed ``galaxy_model`` arguments by (configuration, estimator), built once per process.
@@ -49,8 +49,46 @@ def _model_kwargs(config: CatalogueConfig, estimator: str) -> dict:
             kw["peak"] = float(config.peak)
         if "centroid" in free:
             kw["centroid"] = dist.ImproperUniform(constraints.real, (), (2,))
+        kw.update(_profile_kwargs(config))
         _KWARGS[key] = kw
     return _KWARGS[key]
+
+
+def _profile_kwargs(config: CatalogueConfig) -> dict:
+    """``galaxy_model``'s profile and PSF arguments of a configuration (none for the paper's
+    Gaussian without a PSF, so that configuration's compiled programs are unchanged)."""
+    import jax.numpy as jnp
+
+    from ..profiles import PSFMixture
+
+    kw: dict = {}
+    if config.profile != "gauss":
+        kw["profile"] = config.profile
+    if config.sersic_n is not None:
+        kw["sersic_n"] = float(config.sersic_n)
+    if config.psf_sigma is not None:
+        kw["psf_sigma"] = float(config.psf_sigma)
+    if config.psf is not None:
+        mix = psf_mixture(config.psf)
+        kw["psf"] = PSFMixture(jnp.asarray(mix.amplitudes), jnp.asarray(mix.covariances),
+                               None if mix.offsets is None else jnp.asarray(mix.offsets))
+    return kw
+
+
+def _reference_norm(config: CatalogueConfig, stamp_shape) -> float:
+    r"""$\lVert I\rVert = (\sum_p I_p^2)^{1/2}$ of the S/N reference galaxy (the configured
+    profile, size, brightness and PSF at ``e = (0.3, 0)``, centred), rendered by ``galaxy_model``."""
+    import jax.numpy as jnp
+    from numpyro import handlers
+
+    from ..models import galaxy_model
+
+    kw = {k: v for k, v in _model_kwargs(config, "mle").items() if k not in ("prior", "size", "flux", "centroid")}
+    kw["size"] = float(config.size)
+    kw.update({"flux": float(config.flux)} if config.flux is not None else {"peak": float(config.peak)})
+    model = handlers.substitute(handlers.seed(galaxy_model, 0), data={"e": jnp.array([0.3, 0.0])})
+    tr = handlers.trace(model).get_trace(noise_sigma=1.0, shape=tuple(int(v) for v in stamp_shape), **kw)
+    return float(jnp.sqrt(jnp.sum(tr["image"]["fn"].base_dist.loc ** 2)))
 
 
 def _reference_setup(config: CatalogueConfig, stamp_shape):
@@ -117,7 +155,10 @@ def fit_chunk(source: StampSource, config: CatalogueConfig, start: int, stop: in
         cols["noise_sigma"] = 1.0 / np.sqrt(np.mean(1.0 / sigma.reshape(m, -1) ** 2, axis=1))
     else:
         cols["noise_sigma"] = np.asarray(sigma, dtype=np.float64)
-        cols["snr"] = np.asarray(snr_for_noise_sigma(sigma, _reference_setup(config, source.stamp_shape)))
+        if _profile_kwargs(config):  # a profile or PSF beyond the paper's: rendered by the model
+            cols["snr"] = _reference_norm(config, source.stamp_shape) / np.asarray(sigma, dtype=np.float64)
+        else:
+            cols["snr"] = np.asarray(snr_for_noise_sigma(sigma, _reference_setup(config, source.stamp_shape)))
     key = jax.random.PRNGKey(config.seed)
     for est in config.estimators:
         p = est

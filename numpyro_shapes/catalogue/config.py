@@ -14,6 +14,8 @@ import numpy as np
 
 from ..errors import ShapesValueError, check_integer
 
+#: Galaxy profiles (``galaxy_model(profile=...)``; ``"sersic"`` with ``sersic_n``).
+PROFILES = ("gauss", "exp", "dev", "sersic")
 #: Estimators a catalogue can carry: the MAP under ``EllipticityPrior(sigma_e)`` and the MLE.
 ESTIMATORS = ("map", "mle")
 #: Parameters that can be free (``e`` always is); the others are fixed to the configuration.
@@ -41,6 +43,15 @@ class CatalogueConfig(NamedTuple):
             ``batch_size="auto"`` (:func:`~numpyro_shapes.fit.auto_batch_size` of the free
             parameters and the stamp shape), so it too is fixed by the configuration.
         seed: seed of the one PRNG key used for every chunk (median initialisation).
+        profile: the galaxy profile, one of :data:`PROFILES` (``docs/realistic.md``); ``size``
+            is then its half-light radius (``"gauss"``: the paper's scale length $r$).
+        sersic_n: the Sérsic index of ``profile="sersic"`` (else ``None``).
+        psf_sigma: a Gaussian PSF's width (pixels), or ``None``.
+        psf: a Gaussian-mixture PSF for every stamp of the input, as plain lists
+            ``{"amplitudes": [L], "covariances": [L][2][2], "offsets": [L][2] or None}``
+            (:func:`psf_json` of a :class:`~numpyro_shapes.profiles.PSFMixture`), or ``None``.
+        psf_residual: when ``psf`` was fitted to the input's PSF image, the fit's max
+            $|\text{model} - \text{star}|$ / peak (:class:`~numpyro_shapes.psf.PSFFit`).
     """
 
     estimators: tuple = ("map", "mle")
@@ -52,6 +63,11 @@ class CatalogueConfig(NamedTuple):
     method: str = "fast"
     chunk_size: int = 1024
     seed: int = 0
+    profile: str = "gauss"
+    sersic_n: float | None = None
+    psf_sigma: float | None = None
+    psf: dict | None = None
+    psf_residual: float | None = None
 
 
 def _as_names(name: str, value: Any) -> tuple[str, ...]:
@@ -85,12 +101,22 @@ def make_config(
     method: str = "fast",
     chunk_size: int = 1024,
     seed: int = 0,
+    profile: str = "gauss",
+    sersic_n: float | None = None,
+    psf_sigma: float | None = None,
+    psf: Any = None,
+    psf_residual: float | None = None,
 ) -> CatalogueConfig:
     """A validated :class:`CatalogueConfig` (``peak`` defaults to 1 when ``flux`` is not given).
 
+    ``psf`` is a :class:`~numpyro_shapes.profiles.PSFMixture` or its :func:`psf_json` lists.
+
     Raises:
-        ShapesValueError: an unknown estimator or free parameter, ``free`` without ``"e"``,
-            both ``peak`` and ``flux``, a non-positive width/size/chunk size, or an unknown method.
+        ShapesValueError: an unknown estimator, free parameter or profile, ``free`` without
+            ``"e"``, both ``peak`` and ``flux``, both ``psf`` and ``psf_sigma``, ``sersic_n``
+            without ``profile="sersic"`` (or outside its range), a non-positive
+            width/size/chunk size, or an unknown method.
+        ShapesShapeError: a ``psf`` mixture of inconsistent shapes.
     """
     est = _as_names("estimators", estimators)
     bad = [e for e in est if e not in ESTIMATORS]
@@ -110,10 +136,59 @@ def make_config(
     if method not in ("fast", "robust"):
         raise ShapesValueError(f"method must be 'fast' or 'robust', got {method!r}")
     check_integer("chunk_size", chunk_size, minimum=1)
+    if profile not in PROFILES:
+        raise ShapesValueError(f"profile must be one of {PROFILES}, got {profile!r}")
+    if profile == "sersic":
+        from ..profiles import check_sersic_n
+
+        check_sersic_n("sersic_n", sersic_n)
+        sersic_n = float(sersic_n)
+    elif sersic_n is not None:
+        raise ShapesValueError(f"sersic_n applies to profile='sersic' only, got profile={profile!r}, sersic_n={sersic_n!r}")
+    if psf is not None and psf_sigma is not None:
+        raise ShapesValueError(f"give at most one of psf (a Gaussian mixture) and psf_sigma (a Gaussian), got both (psf_sigma={psf_sigma!r})")
+    psf_sigma = None if psf_sigma is None else _positive_float("psf_sigma", psf_sigma)
+    psf = None if psf is None else psf_json(psf_mixture(psf))
+    if psf_residual is not None:
+        psf_residual = float(psf_residual)
     return CatalogueConfig(
         estimators=est, free=fr, sigma_e=_positive_float("sigma_e", sigma_e), size=_positive_float("size", size),
         peak=peak, flux=flux, method=method, chunk_size=int(chunk_size), seed=int(seed),
+        profile=str(profile), sersic_n=sersic_n, psf_sigma=psf_sigma, psf=psf, psf_residual=psf_residual,
     )
+
+
+def psf_json(psf: Any) -> dict:
+    """A :class:`~numpyro_shapes.profiles.PSFMixture` as JSON lists (the configuration's ``psf``)."""
+    from ..psf import _check_psf
+
+    psf = _check_psf("psf", psf)
+    return {"amplitudes": np.asarray(psf.amplitudes, float).tolist(),
+            "covariances": np.asarray(psf.covariances, float).tolist(),
+            "offsets": None if psf.offsets is None else np.asarray(psf.offsets, float).tolist()}
+
+
+def psf_mixture(psf: Any):
+    """The :class:`~numpyro_shapes.profiles.PSFMixture` of a configuration's ``psf`` lists
+    (or a mixture, checked).
+
+    Raises:
+        ShapesValueError: not a mixture or a dict with ``amplitudes`` and ``covariances``;
+            non-finite values.
+        ShapesShapeError: inconsistent shapes.
+    """
+    from ..profiles import PSFMixture
+    from ..psf import _check_psf
+
+    if isinstance(psf, dict):
+        try:
+            amps, covs = np.asarray(psf["amplitudes"], float), np.asarray(psf["covariances"], float)
+        except (KeyError, TypeError, ValueError):
+            raise ShapesValueError("psf lists need numeric 'amplitudes' (L,) and 'covariances' (L, 2, 2), "
+                                   f"got keys {sorted(psf)}") from None
+        offs = psf.get("offsets")
+        psf = PSFMixture(amps, covs, None if offs is None else np.asarray(offs, float))
+    return _check_psf("psf", psf)
 
 
 def _config_json(config: CatalogueConfig) -> dict:

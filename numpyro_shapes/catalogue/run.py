@@ -261,6 +261,9 @@ class CatalogueSummary(NamedTuple):
         wall_s: wall time of this call.
         fit_rate: objects per second of wall time over the chunks computed by this call.
         parts: the part-file folder (``None`` once removed).
+        psf_residual: when the PSF was fitted to the input's PSF image, the fit's max
+            $|\text{model} - \text{star}|$ / peak (above
+            :data:`~numpyro_shapes.psf.PSF_RESIDUAL_LIMIT` it warned); else ``None``.
     """
 
     output: Path
@@ -272,10 +275,23 @@ class CatalogueSummary(NamedTuple):
     wall_s: float
     fit_rate: float
     parts: Path | None
+    psf_residual: float | None = None
 
 
 def _looks_like_parts(d: Path) -> bool:
     return all(f.name == "manifest.json" or f.name == "log.jsonl" or f.name.startswith(("part-", ".tmp-")) for f in d.iterdir())
+
+
+def _fit_file_psf(source, n_components: int | None):
+    """The Gaussian mixture of the input's PSF image and its residual (errors name the file)."""
+    from ..errors import ShapesShapeError
+    from ..psf import DEFAULT_PSF_COMPONENTS, fit_psf_image
+
+    try:
+        fit = fit_psf_image(source.read_psf(), n_components=DEFAULT_PSF_COMPONENTS if n_components is None else n_components)
+    except (ShapesValueError, ShapesShapeError) as err:
+        raise type(err)(f"the PSF image of {source.path!r}: {err}") from None
+    return fit.psf, float(fit.residual)
 
 
 def run_catalogue(
@@ -292,6 +308,11 @@ def run_catalogue(
     method: str = "fast",
     chunk_size: int = 1024,
     seed: int = 0,
+    profile: str = "gauss",
+    sersic_n: float | None = None,
+    psf_sigma: float | None = None,
+    psf: Any = None,
+    psf_components: int | None = None,
     scheduler: Any = None,
     dask_workers: int | None = None,
     resume: bool = True,
@@ -316,6 +337,17 @@ def run_catalogue(
         method: ``"fast"`` (default; robust fallback for every non-converged fit) or ``"robust"``.
         chunk_size: rows per chunk: the unit of work, of resumption and of memory.
         seed: seed of the fixed PRNG key.
+        profile: galaxy profile, ``"gauss"`` (the paper's), ``"exp"``, ``"dev"`` or ``"sersic"``
+            (``size`` is then the half-light radius; ``docs/realistic.md``).
+        sersic_n: the index of ``profile="sersic"``.
+        psf_sigma: a Gaussian PSF's width in pixels.
+        psf: a :class:`~numpyro_shapes.profiles.PSFMixture` for every stamp. Without ``psf``
+            and ``psf_sigma``, a PSF image in the input (npz/zarr array ``psf``, FITS
+            extension ``PSF``: one star for the file) is fitted by
+            :func:`~numpyro_shapes.psf.fit_psf_image` and used; its residual is in the
+            manifest and the summary, and a poor fit warns (``PSFFitWarning``).
+        psf_components: Gaussians of that fit (default
+            :data:`~numpyro_shapes.psf.DEFAULT_PSF_COMPONENTS`).
         scheduler: a ``dask.distributed`` scheduler address or ``Client``: run the chunks there.
         dask_workers: start a local Dask cluster of this many single-threaded worker processes.
         resume: reuse the part files of an interrupted run with the same manifest.
@@ -339,11 +371,16 @@ def run_catalogue(
         ShapesPrecisionError: an in-process run with x64 off.
     """
     t_start = time.perf_counter()
-    config = make_config(estimators=estimators, free=free, sigma_e=sigma_e, size=size, peak=peak, flux=flux,
-                         method=method, chunk_size=chunk_size, seed=seed)
+    kw = dict(estimators=estimators, free=free, sigma_e=sigma_e, size=size, peak=peak, flux=flux, method=method,
+              chunk_size=chunk_size, seed=seed, profile=profile, sersic_n=sersic_n, psf_sigma=psf_sigma, psf=psf)
+    make_config(**kw)  # the options checked before any file is read
     output = Path(output)
     _output_format(output)
     source = read_stamps(input, meta=meta)
+    psf_residual = None
+    if psf is None and psf_sigma is None and source.psf_shape is not None:
+        kw["psf"], psf_residual = _fit_file_psf(source, psf_components)
+    config = make_config(**kw, psf_residual=psf_residual)
     distributed = scheduler is not None or dask_workers is not None
     if scheduler is not None and dask_workers is not None:
         raise ShapesValueError("give at most one of scheduler (an existing cluster) and dask_workers (a local cluster)")
@@ -426,7 +463,7 @@ def run_catalogue(
             shutil.rmtree(parts)
             kept = None
         return CatalogueSummary(output, n, n_chunks, len(todo), reused, counts, time.perf_counter() - t_start,
-                                todo_rows / fit_s if todo_rows and fit_s > 0 else float("nan"), kept)
+                                todo_rows / fit_s if todo_rows and fit_s > 0 else float("nan"), kept, config.psf_residual)
 
 
 def _run_serial(tasks: Iterator[dict]) -> Iterator[dict]:

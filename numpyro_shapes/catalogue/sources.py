@@ -68,6 +68,8 @@ class StampSource:
         meta_path: the metadata file, or ``None`` (metadata in the stamp file, or none).
         meta_columns: per-object metadata columns copied to the output (``id`` excluded).
         has_id: an ``id`` column exists (else ids are the row numbers ``0..n-1``).
+        psf_shape: ``(py, px)`` of the file's PSF image (a star for every stamp: npz/zarr
+            array ``psf``, FITS image extension ``PSF``), or ``None`` (:meth:`read_psf`).
     """
 
     path: str
@@ -80,6 +82,7 @@ class StampSource:
     meta_columns: tuple = ()
     has_id: bool = False
     locator: dict = field(default_factory=dict)
+    psf_shape: tuple | None = None
 
     @property
     def per_pixel_noise(self) -> bool:
@@ -124,6 +127,20 @@ class StampSource:
         else:
             sigma = nz
         return StampChunk(start, images, sigma, ids, meta)
+
+    def read_psf(self) -> np.ndarray | None:
+        """The file's PSF image ``(py, px)`` (float64), or ``None`` when it has none."""
+        if self.psf_shape is None:
+            return None
+        loc = self.locator
+        if self.format == "fits":
+            from astropy.io import fits
+
+            with fits.open(self.path, memmap=False) as hdul:
+                return np.asarray(hdul[loc["psf"]].data, dtype=np.float64)
+        if self.format == "npz":
+            return np.asarray(_npz_member(self.path, loc["members"]["psf"]), dtype=np.float64)
+        return np.asarray(_zarr_group(self.path)[loc["members"]["psf"]][...], dtype=np.float64)
 
     def fingerprint(self) -> dict:
         """Size and SHA-256 of the input (and metadata) files, for the resume check."""
@@ -382,8 +399,25 @@ def _read_fits(p: Path) -> StampSource:
                 has_id = "id" in allc
                 cols = tuple(c for c in allc if c != "id")
                 break
+        i_psf, psf_shape = None, None
+        if "PSF" in names:
+            i_psf = names.index("PSF")
+            if not hdul[i_psf].is_image:
+                raise ShapesShapeError(f"psf: the PSF extension of {str(p)!r} must be an image HDU")
+            psf_shape = tuple(int(v) for v in hdul[i_psf].shape)
+            _check_psf_shape(f"psf (PSF extension of {str(p)!r})", psf_shape, n)
     return StampSource(str(p.resolve()), "fits", n, stamp, "weight" if has[0] == "WEIGHT" else "sigma", layout,
-                       None, cols, has_id, {"images": i_img, "noise": i_noise, "meta": i_meta, "noise_name": noise_name})
+                       None, cols, has_id, {"images": i_img, "noise": i_noise, "meta": i_meta, "noise_name": noise_name,
+                                            "psf": i_psf}, psf_shape)
+
+
+def _check_psf_shape(name: str, shape: tuple, n: int) -> None:
+    """One PSF image for the file: ``(py, px)``, at least 3 x 3."""
+    if len(shape) == 3 and shape[0] == n:
+        raise ShapesShapeError(f"{name}: one PSF image per object {shape} is not supported yet; give one (py, px) "
+                               "image for the file (a catalogue per PSF, or fit_map with psf= per group)")
+    if len(shape) != 2 or min(shape) < 3:
+        raise ShapesShapeError(f"{name} must be one (py, px) image of at least 3 x 3 pixels, got shape {shape}")
 
 
 def _split_members(p: Path, keys: Sequence[str], shape_of: Callable[[str], tuple], kind: str):
@@ -402,18 +436,21 @@ def _split_members(p: Path, keys: Sequence[str], shape_of: Callable[[str], tuple
     nkey = (sig + wt)[0]
     noise_name = f"noise ({kind} key {nkey!r} of {str(p)!r})"
     layout = _noise_layout(noise_name, shape_of(nkey), n, stamp)
+    psf = "psf" if "psf" in keys else None
+    if psf is not None:
+        _check_psf_shape(f"psf ({kind} key 'psf' of {str(p)!r})", shape_of(psf), n)
     has_id = "id" in keys
     if has_id and shape_of("id") != (n,):
         raise ShapesShapeError(f"id ({kind} key 'id' of {str(p)!r}) must have shape ({n},), got {shape_of('id')}")
     meta = {}
     for k in keys:
-        if k in (img[0], nkey, "id"):
+        if k in (img[0], nkey, "id", psf):
             continue
         s = shape_of(k)
         if s != (n,):
             raise ShapesShapeError(f"metadata ({kind} key {k!r} of {str(p)!r}) must have shape ({n},) (one value per object), got {s}")
         meta[k] = k
-    members = {"images": img[0], "noise": nkey, "id": "id" if has_id else None}
+    members = {"images": img[0], "noise": nkey, "id": "id" if has_id else None, "psf": psf}
     return n, stamp, ("weight" if wt else "sigma"), layout, has_id, members, meta, noise_name
 
 
@@ -437,7 +474,8 @@ def _read_npz(p: Path) -> StampSource:
         if dt.kind not in "fiu":
             raise ShapesValueError(f"input {str(p)!r}: {k[:-4]!r} must be a real numeric array, got dtype {dt}")
     return StampSource(str(p.resolve()), "npz", n, stamp, noise, layout, None, tuple(meta), has_id,
-                       {"members": members, "meta": meta, "noise_name": noise_name})
+                       {"members": members, "meta": meta, "noise_name": noise_name},
+                       shape_of("psf") if members["psf"] is not None else None)
 
 
 def _read_zarr(p: Path) -> StampSource:
@@ -445,7 +483,8 @@ def _read_zarr(p: Path) -> StampSource:
     keys = list(group.array_keys())
     n, stamp, noise, layout, has_id, members, meta, noise_name = _split_members(p, keys, lambda k: tuple(group[k].shape), "zarr")
     return StampSource(str(p.resolve()), "zarr", n, stamp, noise, layout, None, tuple(meta), has_id,
-                       {"members": members, "meta": meta, "noise_name": noise_name})
+                       {"members": members, "meta": meta, "noise_name": noise_name},
+                       tuple(group["psf"].shape) if members["psf"] is not None else None)
 
 
 def _meta_table_info(p: Path) -> tuple[int, list[str]]:

@@ -71,7 +71,7 @@ _REFIT_CHUNK = 256
 #: Chunk length of ``method="fast"``'s robust fallback (the few rows the fast passes leave
 #: unconverged): one fixed length, so the robust program compiles once whatever their count,
 #: and short, because the robust path is much slower than the fast one and a chunk runs in full.
-_FALLBACK_CHUNK = 32
+_FALLBACK_CHUNK = 8
 
 #: Smallest compiled chunk: fewer stamps are padded up to it, so small calls (a handful of
 #: fallback refits, a short S/N point) share one compilation instead of compiling per size.
