@@ -336,39 +336,40 @@ def test_fit_survey_example(tmp_path):
 
 
 def test_psf_image_in_the_input_is_fitted_and_used(tmp_path):
-    """An npz with one PSF image (``psf``) and exponential galaxies through that PSF,
-    noise-free: the catalogue fits the image by ``fit_psf_image``, records the mixture and its
-    residual in the manifest and the summary, and the MLE of ``profile="exp"`` through it is
-    the truth (to 1e-5: noise-free, only the right profile and PSF give it). The S/N column is the
-    configured exponential's norm through the PSF over sigma. Bad PSF inputs are typed errors."""
+    """``examples/survey_with_psf.py`` noise-free: an npz with one PSF image (``psf``) and
+    exponential galaxies through that PSF. The catalogue fits the image by ``fit_psf_image``,
+    records the mixture and its residual in the manifest and the summary, and the MLE of
+    ``profile="exp"`` through it is the truth (to 1e-5: noise-free, only the right profile and
+    PSF give it). The S/N column is the configured exponential's norm through the PSF over
+    sigma. Bad PSF inputs are typed errors."""
     from numpyro_shapes.profiles import mixture_image, profile_mixture
-    from numpyro_shapes.psf import moffat_psf, psf_image
+    from numpyro_shapes.psf import moffat_psf
 
-    psf = moffat_psf(3.5, 2.0, n_components=3)
-    star = np.asarray(psf_image(psf, shape=(21, 21)))
-    e_true = np.array([[0.3, -0.1], [-0.2, 0.25], [0.05, 0.4], [0.0, 0.0]])
-    exp = profile_mixture("exp")
-    images = np.stack([np.asarray(mixture_image(jnp.asarray(e), 1.5, 2.0, exp, shape=(16, 16), psf=psf)) for e in e_true])
-    sigma = np.full(len(e_true), 0.01)
-    np.savez(tmp_path / "psf.npz", images=images, noise_sigma=sigma, psf=star)
-    src = cat.read_stamps(tmp_path / "psf.npz")
-    assert src.psf_shape == (21, 21) and src.meta_columns == ()
-    kw = dict(estimators="mle", size=1.5, flux=2.0, profile="exp", chunk_size=4, progress=False)
-    summary = cat.run_catalogue(tmp_path / "psf.npz", tmp_path / "psf.parquet", keep_parts=True, **kw)
+    spec = importlib.util.spec_from_file_location("survey_with_psf", ROOT / "examples" / "survey_with_psf.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    out = mod.main(n=4, snr=None, workdir=str(tmp_path), chunk_size=4)
+    src = cat.read_stamps(tmp_path / "stamps.npz")
+    assert src.psf_shape == (21, 21) and src.meta_columns == ("e1_true", "e2_true")
+    summary = out["summary"]
     assert summary.psf_residual is not None and summary.psf_residual < 1e-6  # the star is a 3-Gaussian mixture
-    manifest = json.loads((tmp_path / "psf.parquet.parts" / "manifest.json").read_text())
+    manifest = json.loads((out["parts"] / "manifest.json").read_text())
     assert manifest["config"]["profile"] == "exp" and len(manifest["config"]["psf"]["amplitudes"]) == 3
-    t = cat.read_table(tmp_path / "psf.parquet")
-    e_fit = np.stack([t.column("mle_e1").to_numpy(), t.column("mle_e2").to_numpy()], axis=1)
+    t = out["table"]
     assert np.all(t.column("mle_status_name").to_numpy(zero_copy_only=False) == "CONVERGED")
-    np.testing.assert_allclose(e_fit, e_true, rtol=0, atol=1e-5)
-    ref = float(np.sqrt(np.sum(np.asarray(mixture_image(jnp.array([0.3, 0.0]), 1.5, 2.0, exp, shape=(16, 16), psf=psf)) ** 2)))
-    np.testing.assert_allclose(t.column("snr").to_numpy(), ref / sigma, rtol=1e-6)
+    np.testing.assert_allclose(out["e_fit"], out["e_true"], rtol=0, atol=1e-5)
+    psf = moffat_psf(3.5, 2.0, n_components=3)
+    ref = float(np.sqrt(np.sum(np.asarray(mixture_image(jnp.array([0.3, 0.0]), mod.HLR, mod.FLUX, profile_mixture("exp"),
+                                                        shape=mod.SHAPE, psf=psf)) ** 2)))
+    np.testing.assert_allclose(t.column("snr").to_numpy(), ref / out["sigma"], rtol=1e-6)
 
+    d = np.load(tmp_path / "stamps.npz")
+    images, sigma, star = d["images"], d["noise_sigma"], d["psf"]
+    kw = dict(estimators="mle", size=mod.HLR, flux=mod.FLUX, profile="exp", chunk_size=4, progress=False)
     np.savez(tmp_path / "nan.npz", images=images, noise_sigma=sigma, psf=np.where(np.arange(21) == 10, np.nan, star))
     with pytest.raises(ShapesValueError, match="the PSF image of .*nan.npz"):
         cat.run_catalogue(tmp_path / "nan.npz", tmp_path / "x.parquet", **kw)
-    np.savez(tmp_path / "per_object.npz", images=images, noise_sigma=sigma, psf=np.stack([star] * len(e_true)))
+    np.savez(tmp_path / "per_object.npz", images=images, noise_sigma=sigma, psf=np.stack([star] * len(images)))
     with pytest.raises(ShapesShapeError, match="one PSF image per object"):
         cat.read_stamps(tmp_path / "per_object.npz")
     np.savez(tmp_path / "tiny.npz", images=images, noise_sigma=sigma, psf=star[:2, :2])
@@ -378,4 +379,4 @@ def test_psf_image_in_the_input_is_fitted_and_used(tmp_path):
                      (dict(profile="sersic"), "sersic_n"), (dict(psf=psf, psf_sigma=0.5), "at most one of psf"),
                      (dict(psf_sigma=0.0), "psf_sigma")):
         with pytest.raises(ShapesValueError, match=msg):
-            cat.run_catalogue(tmp_path / "psf.npz", tmp_path / "x.parquet", **{**kw, **bad})
+            cat.run_catalogue(tmp_path / "stamps.npz", tmp_path / "x.parquet", **{**kw, **bad})

@@ -102,7 +102,7 @@ def _runner(model: Callable, kwargs: dict, settings: RobustSettings | FastSettin
     plan = None
     if method == "fast":  # every pass of a call (quick, full, second fits) runs one program
         settings, first_exact, plan = split_plan(settings)
-    key = (_Ref(model), _freeze(static), tuple(sorted(traced)), _freeze(settings), per_gal, method) + ((first_exact,) if plan else ())
+    key = (_Ref(model), _freeze(static), tuple(sorted(traced)), _freeze(settings), per_gal, method) + ((first_exact,) if plan is not None else ())
     if key not in _RUNNERS:
         if method == "robust":
 
