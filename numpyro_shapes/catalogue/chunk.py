@@ -26,6 +26,7 @@ from .sources import StampSource
 
 #: Fixed ``galaxy_model`` arguments by (configuration, estimator), built once per process.
 _KWARGS: dict = {}
+_NORMS: dict = {}  # S/N reference norms per (configuration, stamp shape)
 
 
 def _model_kwargs(config: CatalogueConfig, estimator: str) -> dict:
@@ -75,9 +76,22 @@ def _profile_kwargs(config: CatalogueConfig) -> dict:
     return kw
 
 
+def _has_profile(config: CatalogueConfig) -> bool:
+    """A profile or PSF beyond the paper's Gaussian without one."""
+    return config.profile != "gauss" or config.psf_sigma is not None or config.psf is not None
+
+
 def _reference_norm(config: CatalogueConfig, stamp_shape) -> float:
     r"""$\lVert I\rVert = (\sum_p I_p^2)^{1/2}$ of the S/N reference galaxy (the configured
-    profile, size, brightness and PSF at ``e = (0.3, 0)``, centred), rendered by ``galaxy_model``."""
+    profile, size, brightness and PSF at ``e = (0.3, 0)``, centred), rendered by ``galaxy_model``
+    once per configuration and stamp shape."""
+    key = (json.dumps(_config_json(config), sort_keys=True), tuple(int(v) for v in stamp_shape))
+    if key not in _NORMS:
+        _NORMS[key] = _render_reference_norm(config, key[1])
+    return _NORMS[key]
+
+
+def _render_reference_norm(config: CatalogueConfig, stamp_shape: tuple) -> float:
     import jax.numpy as jnp
     from numpyro import handlers
 
@@ -87,7 +101,7 @@ def _reference_norm(config: CatalogueConfig, stamp_shape) -> float:
     kw["size"] = float(config.size)
     kw.update({"flux": float(config.flux)} if config.flux is not None else {"peak": float(config.peak)})
     model = handlers.substitute(handlers.seed(galaxy_model, 0), data={"e": jnp.array([0.3, 0.0])})
-    tr = handlers.trace(model).get_trace(noise_sigma=1.0, shape=tuple(int(v) for v in stamp_shape), **kw)
+    tr = handlers.trace(model).get_trace(noise_sigma=1.0, shape=stamp_shape, **kw)
     return float(jnp.sqrt(jnp.sum(tr["image"]["fn"].base_dist.loc ** 2)))
 
 
@@ -155,7 +169,7 @@ def fit_chunk(source: StampSource, config: CatalogueConfig, start: int, stop: in
         cols["noise_sigma"] = 1.0 / np.sqrt(np.mean(1.0 / sigma.reshape(m, -1) ** 2, axis=1))
     else:
         cols["noise_sigma"] = np.asarray(sigma, dtype=np.float64)
-        if _profile_kwargs(config):  # a profile or PSF beyond the paper's: rendered by the model
+        if _has_profile(config):  # rendered by the model
             cols["snr"] = _reference_norm(config, source.stamp_shape) / np.asarray(sigma, dtype=np.float64)
         else:
             cols["snr"] = np.asarray(snr_for_noise_sigma(sigma, _reference_setup(config, source.stamp_shape)))
