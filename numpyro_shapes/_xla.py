@@ -254,16 +254,21 @@ def serialise_lapack(fun: Callable, seen: list | None = None) -> Callable:
     return run
 
 
-def jit(fun: Callable | None = None, **jit_kwargs: Any) -> Callable:
+def jit(fun: Callable | None = None, *, inline_when_traced: bool = False, **jit_kwargs: Any) -> Callable:
     """``jax.jit(fun, **jit_kwargs)`` compiled with :func:`compiler_options`.
 
     Usable as ``jit(f)``, ``jit(f, static_argnames=...)`` or as a decorator
     (``@jit`` / ``@jit(static_argnames=...)``). The ``jax.jit`` object is made at the first call
     (so the backend is not touched at import); calls inside an outer ``jit`` are traced into
-    the outer program as usual.
+    the outer program as usual: as a nested ``jit`` (traced once per abstract signature), or
+    with ``inline_when_traced=True`` as ``fun``'s own operations, so that the outer program is
+    the one it would be without this wrapper. The latter is for the functions a user also calls
+    eagerly, on concrete arrays (one render, one shear estimate): there the call is one compiled
+    program per static setting, instead of one small program compiled and dispatched per
+    operation.
     """
     if fun is None:
-        return lambda f: jit(f, **jit_kwargs)
+        return lambda f: jit(f, inline_when_traced=inline_when_traced, **jit_kwargs)
     plain = jax.jit(fun, **jit_kwargs)  # nested calls: traced into the outer program
     state: dict = {}  # "compiled": the jax.jit object; "serial": lapack_serialised() then
     lapack: list = []  # non-empty once a trace of the serialised program met a LAPACK call
@@ -272,7 +277,7 @@ def jit(fun: Callable | None = None, **jit_kwargs: Any) -> Callable:
     @functools.wraps(fun)
     def call(*args: Any, **kwargs: Any) -> Any:
         if any(isinstance(a, jax.core.Tracer) for a in jax.tree_util.tree_leaves((args, kwargs))):
-            return plain(*args, **kwargs)
+            return fun(*args, **kwargs) if inline_when_traced else plain(*args, **kwargs)
         if not state:
             with _LOCK:
                 if not state:

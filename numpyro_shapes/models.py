@@ -26,6 +26,7 @@ latent is fixed to the value given.
 
 from __future__ import annotations
 
+import functools
 from typing import Any, Sequence
 
 import jax
@@ -35,6 +36,7 @@ import numpyro
 import numpyro.distributions as dist
 from numpyro.distributions import Distribution
 
+from ._xla import jit
 from .distributions import UniformDisk
 from .errors import (
     ShapesShapeError,
@@ -106,6 +108,16 @@ def render_mean(
         ``(..., ny, nx)`` pixel-integrated model images.
     """
     ny, nx = (int(s) for s in shape)
+    quad_order = int(quad_order) if np.ndim(quad_order) == 0 else tuple(int(q) for q in quad_order)
+    return _render_mean(e, size, flux, centroid, psf_sigma, pixel_scale, mixture, psf, shape=(ny, nx),
+                        quad_order=quad_order, render_dtype=render_dtype)
+
+
+@functools.partial(jit, static_argnames=("shape", "quad_order", "render_dtype"), inline_when_traced=True)
+def _render_mean(e, size, flux, centroid, psf_sigma, pixel_scale, mixture, psf, *, shape, quad_order, render_dtype):
+    """:func:`render_mean` with its settings normalised: one compiled program per static setting
+    when called on concrete arrays (a simulation), the same operations inline in a model."""
+    ny, nx = shape
     c0 = jnp.array([0.5 * nx * pixel_scale, 0.5 * ny * pixel_scale])
 
     def one(e_, s_, f_, c_):

@@ -171,42 +171,59 @@ def _laplace_factor(h: jax.Array, fallback_sd: float = 1e-2) -> jax.Array:
 # --------------------------------------------------------------------------------------
 
 
-def _nuts_one(image, sigma, t_map, h_map, key, *, flat, lp_fn, both_fn, gen, num_warmup, num_samples, num_chains, target_accept_prob, max_tree_depth, dense_mass, init_scale, forward_mode):
-    init_kernel, sample_kernel = hmc(potential_fn_gen=gen, algo="NUTS")
+def _nuts_starts(image, sigma, t_map, h_map, key, *, flat, lp_fn, num_chains, init_scale, **_):
+    """The chains' starting points ``(C, k)`` (a Laplace draw inside the support, else the
+    MAP itself) and their keys, for one galaxy."""
     lfac = _laplace_factor(h_map)
     k_init, k_run = jax.random.split(key)
 
-    def init_point(kc):  # a Laplace draw inside the support, else the MAP itself
+    def init_point(kc):
         t = t_map + init_scale * lfac @ jax.random.normal(kc, t_map.shape)
         return jnp.where(jnp.isfinite(lp_fn(t, image, sigma)), t, t_map)
 
-    t0 = jax.vmap(init_point)(jax.random.split(k_init, num_chains))
+    return jax.vmap(init_point)(jax.random.split(k_init, num_chains)), jax.random.split(k_run, num_chains)
 
-    def chain(t_init, kc):
-        u0 = _unconstrain(flat, t_init)
-        state = init_kernel(
-            u0, num_warmup, target_accept_prob=target_accept_prob, max_tree_depth=max_tree_depth,
-            dense_mass=dense_mass, forward_mode_differentiation=forward_mode, model_args=(image, sigma), rng_key=kc,
-        )
 
-        def warm(s, _):
-            s = sample_kernel(s, model_args=(image, sigma))
-            return s, s.num_steps
+def _nuts_chain(t_init, kc, image, sigma, *, flat, gen, num_warmup, num_samples, target_accept_prob, max_tree_depth,
+                dense_mass, forward_mode, **_):
+    """One chain of NUTS (NumPyro's ``hmc(algo="NUTS")`` kernel) from ``t_init``: warm-up
+    (step size, mass matrix) then ``num_samples`` draws in unconstrained coordinates."""
+    init_kernel, sample_kernel = hmc(potential_fn_gen=gen, algo="NUTS")
+    state = init_kernel(
+        _unconstrain(flat, t_init), num_warmup, target_accept_prob=target_accept_prob, max_tree_depth=max_tree_depth,
+        dense_mass=dense_mass, forward_mode_differentiation=forward_mode, model_args=(image, sigma), rng_key=kc,
+    )
 
-        state, warm_steps = lax.scan(warm, state, None, length=num_warmup)
+    def step(s, _):
+        s = sample_kernel(s, model_args=(image, sigma))
+        return s, (s.z, s.diverging, s.num_steps, s.accept_prob, s.energy, s.potential_energy)
 
-        def step(s, _):
-            s = sample_kernel(s, model_args=(image, sigma))
-            return s, (s.z, s.diverging, s.num_steps, s.accept_prob, s.energy, s.potential_energy)
+    # One scan over warm-up and sampling (the kernel adapts while its iteration count is below
+    # num_warmup): the NUTS transition is traced, batched and compiled once, not once per
+    # phase. The warm-up draws are dropped, their tree sizes kept.
+    state, out = lax.scan(step, state, None, length=num_warmup + num_samples)
+    warm_steps = out[2][:num_warmup]
+    out = jax.tree_util.tree_map(lambda x: x[num_warmup:], out)
+    return out + (state.adapt_state.step_size, warm_steps)
 
-        state, out = lax.scan(step, state, None, length=num_samples)
-        return out + (state.adapt_state.step_size, warm_steps)
 
-    u, div, nsteps, acc, energy, pe, step_size, warm_steps = jax.vmap(chain)(t0, jax.random.split(k_run, num_chains))
-    t = jax.vmap(jax.vmap(lambda ui: _constrain(flat, ui)))(u)
-    lp, ll = jax.vmap(jax.vmap(lambda ti: both_fn(ti, image, sigma)))(t)
-    return dict(t=t, diverging=div, n_steps=nsteps, acceptance_rate=acc, energy=energy, lp=-pe, log_density=lp, step_size=step_size,
-                warmup_n_steps=warm_steps, log_likelihood=ll)
+def _nuts_chunk(images, sigmas, t_maps, h_maps, index, key, *, flat, both_fn, **settings):
+    """NUTS for a chunk of ``G`` galaxies, ``C`` chains each: one ``vmap`` over the ``G C``
+    chains (a vmap of a vmap would batch NumPyro's nested tree-building loops twice when the
+    program is traced), galaxy ``g`` seeded by ``fold_in(key, index[g])``."""
+    keys = jax.vmap(jax.random.fold_in, in_axes=(None, 0))(key, index)
+    t0, kcs = jax.vmap(partial(_nuts_starts, flat=flat, **settings))(images, sigmas, t_maps, h_maps, keys)
+    g, c = t0.shape[:2]
+    per_chain = lambda x: jnp.repeat(x, c, axis=0)  # noqa: E731  (galaxy-major, as t0.reshape)
+    u, div, nsteps, acc, energy, pe, step_size, warm_steps = jax.tree_util.tree_map(
+        lambda x: x.reshape((g, c) + x.shape[1:]),
+        jax.vmap(partial(_nuts_chain, flat=flat, **settings))(
+            t0.reshape((g * c,) + t0.shape[2:]), kcs.reshape((g * c,) + kcs.shape[2:]), per_chain(images), per_chain(sigmas)),
+    )
+    t = jax.vmap(jax.vmap(jax.vmap(lambda ui: _constrain(flat, ui))))(u)
+    lp, ll = jax.vmap(lambda tg, im, sg: jax.vmap(jax.vmap(lambda ti: both_fn(ti, im, sg)))(tg))(t, images, sigmas)
+    return dict(t=t, diverging=div, n_steps=nsteps, acceptance_rate=acc, energy=energy, lp=-pe, log_density=lp,
+                step_size=step_size, warmup_n_steps=warm_steps, log_likelihood=ll)
 
 
 def _student_t(key, loc, lfac, df, n):
@@ -563,16 +580,18 @@ def _sampler(method: str, model, kwargs: dict, settings: dict, flat: _Flat):
         lp_fn = _log_density_fn(model, kwargs, flat)
         both_fn = _log_density_fn(model, kwargs, flat, with_likelihood=True)
         if method == "nuts":
-            one = partial(_nuts_one, flat=flat, lp_fn=lp_fn, both_fn=both_fn, gen=_potential_gen(model, kwargs, flat), **settings)
+            chunk = partial(_nuts_chunk, flat=flat, lp_fn=lp_fn, both_fn=both_fn, gen=_potential_gen(model, kwargs, flat),
+                            **settings)
         else:
             one = partial(_laplace_is_one, both_fn=both_fn, **settings)
 
-        def per_galaxy(image, sigma, t_map, h_map, index, key):
-            return one(image, sigma, t_map, h_map, jax.random.fold_in(key, index))
+            def per_galaxy(image, sigma, t_map, h_map, index, key):
+                return one(image, sigma, t_map, h_map, jax.random.fold_in(key, index))
 
+            chunk = jax.vmap(per_galaxy, in_axes=(0, 0, 0, 0, 0, None))
         if len(_RUNNERS) >= _MAX_RUNNERS:
             _RUNNERS.pop(next(iter(_RUNNERS)))
-        _RUNNERS[cache_key] = jit(jax.vmap(per_galaxy, in_axes=(0, 0, 0, 0, 0, None)))
+        _RUNNERS[cache_key] = jit(chunk)
     return _RUNNERS[cache_key]
 
 

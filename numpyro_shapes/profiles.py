@@ -44,6 +44,7 @@ collapses onto one Gaussian).
 
 from __future__ import annotations
 
+import functools
 import math
 from typing import NamedTuple, Sequence
 
@@ -51,6 +52,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from ._xla import jit
 from .errors import ShapesShapeError, ShapesValueError, check_ellipticity, check_finite, check_positive, is_concrete
 from .render import DEFAULT_QUAD_ORDER, _check_shape, gaussian_image_cov, quad_order_for_cov
 
@@ -412,17 +414,18 @@ def component_covariances(e: jax.Array, size: jax.Array, mixture: Mixture, psf=N
     return amps, covs, offs
 
 
+#: :func:`component_covariances` of a batch of galaxies, one compiled program.
+_batch_covariances = jit(jax.vmap(component_covariances, in_axes=(0, 0, None, None)))
+
+
 def mixture_quad_orders(e, size, mixture: Mixture, psf=None, *, pixel_scale: float = 1.0) -> tuple[int, ...]:
     """Per-component Gauss–Legendre orders (:func:`~numpyro_shapes.render.quad_order_for_cov`)
     for concrete ``e`` (``(..., 2)``: the worst of a batch decides) and ``size``."""
     e = np.asarray(e, float).reshape(-1, 2)
     s = np.broadcast_to(np.asarray(size, float).reshape(-1), (e.shape[0],))
-    orders = None
-    for ei, si in zip(e, s):
-        _, covs, _ = component_covariances(ei, si, jax.tree_util.tree_map(np.asarray, mixture), psf)
-        got = tuple(quad_order_for_cov(c, pixel_scale=pixel_scale) for c in np.asarray(covs))
-        orders = got if orders is None else tuple(max(x, y) for x, y in zip(orders, got))
-    return orders
+    _, covs, _ = _batch_covariances(e, s, jax.tree_util.tree_map(np.asarray, mixture), psf)
+    covs = np.asarray(covs)  # (n, M, 2, 2)
+    return tuple(quad_order_for_cov(covs[:, j], pixel_scale=pixel_scale) for j in range(covs.shape[1]))
 
 
 def mixture_flux_from_peak(size: jax.Array, mixture: Mixture, peak: jax.Array = 1.0) -> jax.Array:
@@ -497,13 +500,25 @@ def mixture_image(
             raise ShapesShapeError(f"e must have shape (2,) for one galaxy (vmap for many), got {np.shape(e)}")
         if quad_order is None and is_concrete(mixture, psf):
             quad_order = mixture_quad_orders(e, size, mixture, psf, pixel_scale=pixel_scale)
-    amps, covs, offs = component_covariances(e, size, mixture, psf)
-    m = amps.shape[0]
+    m = len(mixture.amplitudes) * (1 if psf is None or not isinstance(psf, PSFMixture) else len(psf.amplitudes))
     if quad_order is None:
         quad_order = DEFAULT_QUAD_ORDER
     orders = (int(quad_order),) * m if np.ndim(quad_order) == 0 else tuple(int(q) for q in quad_order)
     if len(orders) != m:
         raise ShapesValueError(f"quad_order must be one int or {m} (one per galaxy x PSF component), got {len(orders)}")
+    return _mixture_image(e, size, flux, mixture, psf, center, pixel_scale, shape=(ny, nx), orders=orders,
+                          custom_derivatives=bool(custom_derivatives), compute_dtype=compute_dtype)
+
+
+@functools.partial(jit, static_argnames=("shape", "orders", "custom_derivatives", "compute_dtype"),
+                   inline_when_traced=True)
+def _mixture_image(e, size, flux, mixture, psf, center, pixel_scale, *, shape, orders, custom_derivatives,
+                   compute_dtype):
+    """:func:`mixture_image` once its arguments are checked, ``orders`` one per component: one
+    compiled program per static setting when called on concrete arrays, the same operations
+    inline in a traced program."""
+    ny, nx = shape
+    amps, covs, offs = component_covariances(e, size, mixture, psf)
     c0 = jnp.array([0.5 * nx * pixel_scale, 0.5 * ny * pixel_scale]) if center is None else jnp.asarray(center)
     centers = c0 + offs
     unit = jnp.ones((), dtype=jnp.result_type(covs, float))

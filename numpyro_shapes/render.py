@@ -595,6 +595,18 @@ def gaussian_image(
             raise ShapesShapeError(f"e must have shape (2,) for one galaxy (vmap for many), got {np.shape(e)}")
         if quad_order is None:
             quad_order = quad_order_for(e, size, psf_sigma=psf_sigma, pixel_scale=pixel_scale)
+    _check_options(quad_order, compute_dtype)
+    return _gaussian_image(e, size, flux, center, psf_sigma, pixel_scale, shape=(ny, nx), quad_order=quad_order,
+                           custom_derivatives=bool(custom_derivatives), compute_dtype=compute_dtype)
+
+
+@functools.partial(jit, static_argnames=("shape", "quad_order", "custom_derivatives", "compute_dtype"),
+                   inline_when_traced=True)
+def _gaussian_image(e, size, flux, center, psf_sigma, pixel_scale, *, shape, quad_order, custom_derivatives,
+                    compute_dtype):
+    """:func:`gaussian_image` once its arguments are checked: one compiled program per static
+    setting when called on concrete arrays, the same operations inline in a traced program."""
+    ny, nx = shape
     e = jnp.asarray(e)
     out_dtype = jnp.result_type(e, jnp.asarray(size), float)
     img = _render_pixels(covariance(e, size, psf_sigma), center, ny, nx, pixel_scale, quad_order, custom_derivatives,
@@ -700,6 +712,16 @@ def gaussian_image_cov(
                 raise ShapesShapeError(f"center must be (x, y), shape (2,), got {np.shape(center)}")
         if quad_order is None:
             quad_order = quad_order_for_cov(c, pixel_scale=pixel_scale)
+    _check_options(quad_order, compute_dtype)
+    return _gaussian_image_cov(cov, flux, center, pixel_scale, shape=(ny, nx), quad_order=quad_order,
+                               custom_derivatives=bool(custom_derivatives), compute_dtype=compute_dtype)
+
+
+@functools.partial(jit, static_argnames=("shape", "quad_order", "custom_derivatives", "compute_dtype"),
+                   inline_when_traced=True)
+def _gaussian_image_cov(cov, flux, center, pixel_scale, *, shape, quad_order, custom_derivatives, compute_dtype):
+    """:func:`gaussian_image_cov` once its arguments are checked (as :func:`_gaussian_image`)."""
+    ny, nx = shape
     cov = jnp.asarray(cov)
     img = _render_pixels(cov, center, ny, nx, pixel_scale, quad_order, custom_derivatives, compute_dtype,
                          jnp.result_type(cov, float))
@@ -715,14 +737,7 @@ def _render_pixels(cov, center, ny: int, nx: int, pixel_scale, quad_order, custo
     if quad_order is None:
         quad_order = DEFAULT_QUAD_ORDER
     quad_order = int(quad_order)
-    if quad_order < 1:
-        raise ShapesValueError(f"quad_order must be >= 1, got {quad_order}")
-    try:
-        dtype = out_dtype if compute_dtype is None else jnp.dtype(compute_dtype)
-    except TypeError:
-        dtype = None
-    if dtype is None or not jnp.issubdtype(dtype, jnp.floating):
-        raise ShapesValueError(f"compute_dtype must be a floating type (e.g. 'float32'), got {compute_dtype!r}")
+    dtype = out_dtype if compute_dtype is None else jnp.dtype(compute_dtype)
     cov_pix = (cov / pixel_scale**2).astype(dtype)
     if center is None:
         c_pix = jnp.array([0.5 * nx, 0.5 * ny], dtype=dtype)
@@ -730,6 +745,19 @@ def _render_pixels(cov, center, ny: int, nx: int, pixel_scale, quad_order, custo
         c_pix = (jnp.asarray(center) / pixel_scale).astype(dtype)
     n = max(ny, nx)
     return _render_square(cov_pix, c_pix, n, quad_order, bool(custom_derivatives))[:ny, :nx].astype(out_dtype)
+
+
+def _check_options(quad_order, compute_dtype) -> None:
+    """Raise unless ``quad_order`` (None: the default) is an int >= 1 and ``compute_dtype``
+    (None: the arguments' type) a floating type: the static settings of a render."""
+    if quad_order is not None and int(quad_order) < 1:
+        raise ShapesValueError(f"quad_order must be >= 1, got {quad_order}")
+    try:
+        ok = compute_dtype is None or jnp.issubdtype(jnp.dtype(compute_dtype), jnp.floating)
+    except TypeError:
+        ok = False
+    if not ok:
+        raise ShapesValueError(f"compute_dtype must be a floating type (e.g. 'float32'), got {compute_dtype!r}")
 
 
 def _check_shape(shape: Sequence[int]) -> tuple[int, int]:

@@ -39,6 +39,7 @@ with the derivative taken by autodiff through :func:`lens` and any bias function
 
 from __future__ import annotations
 
+import functools
 from typing import Any, Callable, NamedTuple
 
 import jax
@@ -116,7 +117,12 @@ def lens(e_s: Array, g: Array) -> Array:
         ShapesValueError: a concrete ``|e_s| >= 1``, ``|g| >= 1`` or a NaN.
         ShapesShapeError: no trailing axis of length 2, or shapes that do not broadcast.
     """
-    e_s, g = _check_pair("e_s", e_s, g)
+    return _lens(*_check_pair("e_s", e_s, g))
+
+
+@functools.partial(jit, inline_when_traced=True)
+def _lens(e_s: Array, g: Array) -> Array:
+    """:func:`lens` of checked arrays (one compiled program when called on concrete arrays)."""
     a, b = e_s[..., 0], e_s[..., 1]
     g1, g2 = g[..., 0], g[..., 1]
     re_g2, im_g2 = g1**2 - g2**2, 2.0 * g1 * g2  # g^2
@@ -371,6 +377,7 @@ class ShearEstimate(NamedTuple):
     n_failed: Array
 
 
+@functools.partial(jit, static_argnames=("group_size",), inline_when_traced=True)
 def _clustered_mean(y: Array, w: Array, group_size: int) -> tuple[Array, Array, Array]:
     r"""Mean of rows ``y (n, k)`` over rows with ``w = 1``, and its standard error.
 

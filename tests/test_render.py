@@ -945,3 +945,34 @@ def test_typed_errors_name_the_argument(over, exc, names):
         assert n in msg, msg
     # Every error is also a ValueError (ShapesValueError subclasses it).
     assert isinstance(info.value, ValueError)
+
+
+def test_an_eager_render_is_one_compiled_program_and_the_traced_route_agrees(caplog):
+    """Called on concrete arrays, the renderers (and ``shear.lens``) run as one compiled program
+    per static setting, not as a program per operation, and give what the same call traced
+    inside a user's ``jit`` gives. The settings (shapes, orders) are this test's own, so the
+    programs are compiled here whatever ran before in the process."""
+    import logging
+
+    from numpyro_shapes import profiles, shear
+
+    mix = profiles.profile_mixture("exp")
+    e, qo = np.array([0.3, -0.2]), 9
+    calls = {
+        "_gaussian_image": lambda e, s: gaussian_image(e, s, 2.0, shape=(7, 9), psf_sigma=0.9, quad_order=qo),
+        "_mixture_image": lambda e, s: profiles.mixture_image(e, s, 2.0, mix, shape=(7, 9), psf=0.9, quad_order=qo),
+        "_lens": lambda e, s: shear.lens(jnp.broadcast_to(e * s, (3, 7, 2)), jnp.array([0.02, -0.01])),
+    }
+
+    def compiled_by(f, *args):
+        caplog.clear()
+        with jax.log_compiles(), caplog.at_level(logging.WARNING, logger="jax"):
+            out = f(*args)
+        return out, [r.getMessage() for r in caplog.records if r.getMessage().startswith("Compiling")]
+
+    for name, f in calls.items():
+        eager, first = compiled_by(f, e, 0.5)
+        assert any(m.startswith(f"Compiling jit({name})") for m in first), (name, [m[:40] for m in first])
+        np.testing.assert_allclose(eager, jax.jit(f)(e, 0.5), rtol=1e-13, atol=1e-15, err_msg=name)
+        again, second = compiled_by(f, np.array([0.1, 0.25]), 0.6)
+        assert not second and not np.allclose(again, eager), (name, second)

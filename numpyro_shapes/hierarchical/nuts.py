@@ -174,13 +174,15 @@ def _whitened_nuts(potential_gen, *, d, num_warmup, num_samples, num_chains, tar
             z0 = jnp.where(jnp.isfinite(potential_gen(*args)(z0)), z0, jnp.zeros(d))
             state = init_kernel(z0, num_warmup, target_accept_prob=target_accept_prob, dense_mass=True,
                                 model_args=args, rng_key=k1)
-            state = jax.lax.fori_loop(0, num_warmup, lambda _, st: sample_kernel(st, model_args=args), state)
 
             def step(st, _):
                 st = sample_kernel(st, model_args=args)
                 return st, (st.z, st.diverging, st.accept_prob, st.num_steps, st.potential_energy)
 
-            return jax.lax.scan(step, state, None, length=num_samples)[1]
+            # warm-up and sampling in one scan (the kernel adapts while its iteration count is
+            # below num_warmup), so that the NUTS transition is traced and compiled once
+            out = jax.lax.scan(step, state, None, length=num_warmup + num_samples)[1]
+            return jax.tree_util.tree_map(lambda x: x[num_warmup:], out)
 
         return jax.lax.map(chain, jax.random.split(key, num_chains))
 
