@@ -17,7 +17,7 @@ from typing import Any, Callable
 import jax
 from jax.extend import core as jcore
 
-__all__ = ["derivatives", "pruned", "value_grad_hessian"]
+__all__ = ["derivatives", "pruned", "staged", "value_grad_hessian"]
 
 
 def derivatives(f: Callable[[jax.Array], Any], x: jax.Array, order: int) -> tuple:
@@ -56,6 +56,24 @@ def value_grad_hessian(f: Callable[[jax.Array], jax.Array], x: jax.Array) -> tup
 
     h, (v, g) = jax.jacfwd(grad_and_aux, has_aux=True)(x)
     return v, g, h
+
+
+def staged(f: Callable[[jax.Array], Any], x: jax.Array) -> Callable[[jax.Array], Any]:
+    """``f`` as its program: traced once at ``x``'s shape and dtype, then evaluated from the
+    jaxpr, so that each later transformation of it (``jacfwd``, ``vmap``, another trace) replays
+    the recorded equations instead of running ``f``'s Python again. For a NumPyro model's mean
+    or log prior (handlers, distributions, argument checks) that Python costs more to trace than
+    its equations; a fit differentiates it a dozen times. ``f`` may close over arrays and tracers
+    of an enclosing transformation (they become the program's constants). Same values and
+    derivatives as ``f``."""
+    closed, shape = jax.make_jaxpr(f, return_shape=True)(x)
+    run = jcore.jaxpr_as_fun(closed)
+    treedef = jax.tree_util.tree_structure(shape)
+
+    def g(z):
+        return jax.tree_util.tree_unflatten(treedef, run(z))
+
+    return g
 
 
 def pruned(f: Callable[[jax.Array], Any], x: jax.Array) -> Callable[[jax.Array], Any]:

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 from jax.extend import core as jcore
 
-from numpyro_shapes._autodiff import derivatives, pruned, value_grad_hessian
+from numpyro_shapes._autodiff import derivatives, pruned, staged, value_grad_hessian
 
 
 def _n_eqns(jaxpr) -> int:
@@ -118,3 +118,32 @@ def test_pruned_keeps_effects():
     jax.block_until_ready(p(jnp.array([3.0, 1.0])))
     jax.effects_barrier()
     assert seen == [3.0]
+
+
+def test_staged_runs_the_python_once_and_keeps_values_and_derivatives():
+    """``staged(f, x)`` replays f's program under later transformations: f's Python runs once
+    (at staging), and values, forward and reverse derivatives and batching equal f's, also when
+    f closes over a tracer of an enclosing ``vmap``."""
+    calls = []
+
+    def f(x, c=jnp.array([0.3, -1.2, 2.0])):
+        calls.append(1)
+        return jnp.sin(x * c[: x.shape[0]]) ** 2 + jnp.exp(x[0] * x[-1])
+
+    x = jnp.array([0.4, -0.7, 1.1])
+    g = staged(f, x)
+    assert len(calls) == 1
+    np.testing.assert_array_equal(g(x), f(x))
+    np.testing.assert_array_equal(jax.jacfwd(jax.jacfwd(g))(x), jax.jacfwd(jax.jacfwd(f))(x))
+    np.testing.assert_array_equal(jax.grad(lambda z: g(z).sum())(x), jax.grad(lambda z: f(z).sum())(x))
+    n = len(calls)
+    jax.jacfwd(g)(x), jax.vmap(g)(jnp.stack([x, 2 * x]))
+    assert len(calls) == n  # only the direct calls of f above ran its Python
+
+    def outer(scale):  # a closure over a batched tracer
+        h = staged(lambda z: f(z) * scale, x)
+        return jax.jacfwd(h)(x)
+
+    scales = jnp.array([1.0, -2.5])
+    np.testing.assert_allclose(jax.vmap(outer)(scales), jax.vmap(lambda s: jax.jacfwd(lambda z: f(z) * s)(x))(scales),
+                               rtol=1e-15, atol=0)

@@ -14,7 +14,7 @@ from jax.flatten_util import ravel_pytree
 from numpyro import handlers
 from numpyro.distributions import biject_to
 
-from .._autodiff import pruned, value_grad_hessian
+from .._autodiff import pruned, staged, value_grad_hessian
 from .._xla import jit
 from .problem import _candidates, _flat_inverse, _latent_sites, gaussian_observation
 from .results import ELLIPTICITY_SITES, FitStatus, GalaxyFit
@@ -239,9 +239,12 @@ def _fit_one_fast(image, noise_sigma, x_start, plan: FastPlan, *, model, kwargs,
         r"""$f = \tfrac12\sum_p w_p\,[d_p - \mu_p]^2 - \log p$ at ``z`` for mean ``mean_fn`` and log prior ``lp_fn``."""
         return 0.5 * jnp.sum(weight * (d - mean_fn(z)) ** 2) - lp_fn(z)
 
-    mean_x = lambda xf: mean(constrain(xf))  # noqa: E731
-    mean_gn = (lambda xf: mean(constrain(xf), coarse_kw)) if coarse else mean_x  # noqa: E731
-    lp_x = lambda xf: log_prior(constrain(xf))  # noqa: E731
+    # the model's mean and log prior traced once each (staged), then replayed under every
+    # derivative and batching transformation below
+    x0 = x_cands[0]
+    mean_x = staged(lambda xf: mean(constrain(xf)), x0)
+    mean_gn = staged(lambda xf: mean(constrain(xf), coarse_kw), x0) if coarse else mean_x
+    lp_x = pruned(lambda xf: log_prior(constrain(xf)), x0)
 
     k = x_cands.shape[1]
     eye = jnp.eye(k)
@@ -297,9 +300,9 @@ def _fit_one_fast(image, noise_sigma, x_start, plan: FastPlan, *, model, kwargs,
     # The last proposed step is not yet judged: diagnose both end points in the model's
     # parameters and keep the better (exact Hessian for the status and the result), or, with
     # judge_last=False, the proposal alone (not CONVERGED unless it decreased f).
-    mean_t = lambda tf: mean(unravel_t(tf))  # noqa: E731
-    lp_t = lambda tf: log_prior(unravel_t(tf))  # noqa: E731
     t_try = ravel_pytree(constrain(state.x_try))[0]
+    mean_t = staged(lambda tf: mean(unravel_t(tf)), t_try)
+    lp_t = pruned(lambda tf: log_prior(unravel_t(tf)), t_try)
 
     def improves(f_new):
         return jnp.isfinite(f_new) & _no_worse(f_new, state.f_acc)
@@ -328,7 +331,7 @@ def _fit_one_fast(image, noise_sigma, x_start, plan: FastPlan, *, model, kwargs,
     dim = int(math.prod(jnp.shape(cands[0][e_name]))) or 1
     grid = screen_grid(dim)
     screen_kw = {**model_kw, **dict(opts.screen)}
-    mean_screen = lambda tf: mean(unravel_t(tf), screen_kw)  # noqa: E731
+    mean_screen = staged(lambda tf: mean(unravel_t(tf), screen_kw), theta_flat)
 
     def f_screen(tf):
         return objective(mean_screen, lp_t, tf)
