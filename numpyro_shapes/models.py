@@ -108,7 +108,8 @@ def render_mean(
         ``(..., ny, nx)`` pixel-integrated model images.
     """
     ny, nx = (int(s) for s in shape)
-    quad_order = int(quad_order) if np.ndim(quad_order) == 0 else tuple(int(q) for q in quad_order)
+    if quad_order is not None:  # hashable: a static setting of the compiled render
+        quad_order = int(quad_order) if np.ndim(quad_order) == 0 else tuple(int(q) for q in quad_order)
     return _render_mean(e, size, flux, centroid, psf_sigma, pixel_scale, mixture, psf, shape=(ny, nx),
                         quad_order=quad_order, render_dtype=render_dtype)
 

@@ -11,6 +11,7 @@ from numpyro.infer import MCMC, NUTS, Predictive
 from numpyro.infer.util import log_density
 
 from numpyro_shapes import EllipticityPrior, EllipticityPrior1D, galaxy_model, sims
+from numpyro_shapes import profiles as ns_profiles
 from numpyro_shapes.errors import ShapesShapeError, ShapesValueError
 from numpyro_shapes.render import flux_from_peak, gaussian_image
 
@@ -191,3 +192,22 @@ def test_non_positive_flux_or_peak_is_refused_by_the_model_and_the_fit(key, over
         log_density(galaxy_model, (), dict(image=image, noise_sigma=sigma, **over), {"e": jnp.zeros(2)})
     with pytest.raises(ShapesValueError, match=f"{name} must be finite and > 0"):
         fit_map(galaxy_model, image[None], noise_sigma=sigma, method="fast", **over)
+
+
+def test_render_mean_takes_every_form_of_quad_order():
+    """``render_mean``'s quadrature order is one int, one per component (a list or tuple), or
+    ``None`` (the renderer's default): each is a static setting of one compiled render, and
+    the images are the single-galaxy renders'."""
+    from numpyro_shapes.models import render_mean
+    from numpyro_shapes.render import DEFAULT_QUAD_ORDER, gaussian_image
+
+    e = jnp.array([[0.3, -0.1], [0.0, 0.4]])
+    size, flux, cen = jnp.array([1.2, 1.5]), jnp.array([3.0, 2.0]), jnp.zeros((2, 2))
+    ref = np.stack([gaussian_image(e[i], size[i], flux[i], shape=(8, 9), quad_order=DEFAULT_QUAD_ORDER) for i in range(2)])
+    for q in (DEFAULT_QUAD_ORDER, np.int64(DEFAULT_QUAD_ORDER), None):
+        np.testing.assert_allclose(render_mean(e, size, flux, cen, shape=(8, 9), quad_order=q), ref, rtol=1e-13, atol=1e-15)
+    mix = ns_profiles.profile_mixture("exp")
+    orders = [6] * len(mix.amplitudes)
+    a = render_mean(e, size, flux, cen, shape=(8, 9), quad_order=orders, mixture=mix)
+    b = render_mean(e, size, flux, cen, shape=(8, 9), quad_order=tuple(orders), mixture=mix)
+    np.testing.assert_array_equal(a, b)
