@@ -2,11 +2,13 @@
 
 Each case runs in a new Python process: import the package, simulate 16 paper stamps
 (10 x 10, r = 1.2, e = (0.3, 0), S/N 20) and time the first ``fit_map`` call to its result
-(compilation included), then a second call on new stamps (the compiled program reused). Three
-settings per fit: no cache; a cold cache (an empty folder, filled by this process); a warm
-cache (a later process, the folder the cold run filled): the goal of the fast-fitter issue is a
-first fit within 5 s, and within 2 s from the cache. Prints one line per case and appends a JSON
-record to ``benchmarks/results/first_call.jsonl``.
+(compilation included), then a second call on new stamps (the compiled program reused). Four
+settings per fit: no cache; a cold cache (an empty folder, filled by this process:
+``enable_compilation_cache``, which also stores the traced programs); a warm cache (a later
+process, the folder the cold run filled); the warm cache with ``programs=False`` (JAX's
+compiled programs only: the model is traced again). The goal of the fast-fitter issue is a
+first fit within 5 s, and within 2 s from the cache. Prints one line per case and appends a
+JSON record to ``benchmarks/results/first_call.jsonl``.
 
     python benchmarks/bench_first_call.py
     python benchmarks/bench_first_call.py --methods fast robust --prior map
@@ -32,9 +34,9 @@ import jax
 jax.config.update("jax_enable_x64", True)
 import jax.numpy as jnp
 import numpyro_shapes as ns
-cache, method, prior = sys.argv[1], sys.argv[2], sys.argv[3]
+cache, method, prior, programs = sys.argv[1], sys.argv[2], sys.argv[3], sys.argv[4] == "1"
 if cache != "-":
-    ns.enable_compilation_cache(cache)
+    ns.enable_compilation_cache(cache, programs=programs)
 t_import = time.perf_counter() - t0
 flux = float(ns.render.flux_from_peak(jnp.array([0.3, 0.0]), 1.2, 1.0))
 kw = dict(flux=flux, prior=ns.EllipticityPrior(0.3) if prior == "map" else None, method=method)
@@ -50,10 +52,10 @@ print(json.dumps({"import_s": t_import, "first_s": times[0], "second_s": times[1
 """
 
 
-def _child(cache: str, method: str, prior: str) -> dict:
+def _child(cache: str, method: str, prior: str, programs: bool = True) -> dict:
     env = {k: v for k, v in os.environ.items() if k != "XLA_FLAGS"}  # XLA's defaults, as a user gets them
     t = time.perf_counter()
-    out = subprocess.run([sys.executable, "-c", textwrap.dedent(CHILD), cache, method, prior], env=env,
+    out = subprocess.run([sys.executable, "-c", textwrap.dedent(CHILD), cache, method, prior, "1" if programs else "0"], env=env,
                          capture_output=True, text=True, check=True)
     rec = json.loads(out.stdout.strip().splitlines()[-1])
     rec["process_s"] = time.perf_counter() - t
@@ -69,10 +71,11 @@ def main() -> None:
     for method in a.methods:
         for prior in a.prior:
             with tempfile.TemporaryDirectory(prefix="first_call_cache_") as d:
-                for setting, cache in (("no cache", "-"), ("cold cache", d), ("warm cache", d)):
-                    rec = {"method": method, "estimator": prior, "setting": setting, **_child(cache, method, prior)}
+                for setting, cache, programs in (("no cache", "-", False), ("cold cache", d, True), ("warm cache", d, True),
+                                                 ("warm, JAX's cache only", d, False)):
+                    rec = {"method": method, "estimator": prior, "setting": setting, **_child(cache, method, prior, programs)}
                     records.append(rec)
-                    print(f"{method:6s} {prior}  {setting:10s}: first fit {rec['first_s']:6.2f} s, second {rec['second_s']:5.2f} s, "
+                    print(f"{method:6s} {prior}  {setting:22s}: first fit {rec['first_s']:6.2f} s, second {rec['second_s']:5.2f} s, "
                           f"import {rec['import_s']:4.1f} s, whole process {rec['process_s']:5.1f} s, converged {rec['converged']}/16")
     out = Path(__file__).resolve().parent / "results" / "first_call.jsonl"
     out.parent.mkdir(exist_ok=True)

@@ -196,11 +196,11 @@ def main(argv=None) -> dict:
     print(f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores, jax {jax.__version__}, galsim {galsim.__version__}")
     res = {"n": args.n, "step": args.step, "seed": args.seed, "jax": jax.__version__, "cores": os.cpu_count(),
            "date": time.strftime("%Y-%m-%d"), "configs": {}}
+    os.makedirs(os.path.dirname(args.out), exist_ok=True)
     for name in args.configs.split(","):
         res["configs"][name] = run_config(name, args.n, args.step, args.seed, tuple(args.methods.split(",")))
-    os.makedirs(os.path.dirname(args.out), exist_ok=True)
-    with open(args.out, "w") as fh:
-        json.dump(res, fh, indent=1)
+        with open(args.out, "w") as fh:  # after every configuration: a long run keeps what it measured
+            json.dump(res, fh, indent=1)
     return res
 
 

@@ -27,13 +27,37 @@ analysis. Two such programs executing at once from two threads (the package runs
 two threads) deadlock the same way, so on those versions a program that calls LAPACK also
 executes under one process-wide lock, to completion: one at a time, whichever thread runs it.
 ``NUMPYRO_SHAPES_SERIAL_LAPACK=1`` (or ``0``) forces both on (off) for any version.
+
+**Stored programs.** JAX's persistent compilation cache skips the compilation of a program in a
+later process, not its tracing and lowering, which for a fit of the paper's model take longer
+than loading the compiled program (``docs/performance.md``). With
+:func:`enable_compilation_cache`, a :func:`jit` function made with a ``store_key`` (the fits'
+compiled chunks, :mod:`numpyro_shapes.fit.runners`) is also kept in the cache folder as a
+``jax.export`` artefact, the serialised StableHLO of the traced program, one file per key and
+argument signature: a later process deserialises it and compiles it (a cache hit) without
+tracing the model. The file name is a digest of everything the program depends on: the key
+(the model, a module-level function of this package, and its settings, by value), the
+arguments' tree and abstract values, the jax and jaxlib versions, the backend, the compiler
+options, the LAPACK ordering above, and the package's own source files, so that any change to
+the package's code makes new files instead of reusing old ones. Such a program is compiled
+from its exported form in every process, stored or not (without the cache it is exported in
+memory only), so that a process with the store and one without run the same compiled program
+and compute the same bits (XLA compiles the exported module, a call of the traced function,
+not always to the same machine code as the traced function itself: at XLA's optimisation
+level 0 the last bits of a Hessian differed). A function without a key (a user's model, whose
+code a later process could not be sure to find unchanged) or whose program cannot be exported
+(a host callback) runs as an ordinary ``jax.jit`` function.
 """
 
 from __future__ import annotations
 
 import contextlib
 import functools
+import hashlib
+import io
 import os
+import pickle
+import sys
 import threading
 from pathlib import Path
 from typing import Any, Callable
@@ -95,7 +119,7 @@ def default_cache_dir() -> Path | None:
     return Path(base) / "numpyro_shapes" / "jax"
 
 
-def enable_compilation_cache(path: str | os.PathLike | None = None) -> Path | None:
+def enable_compilation_cache(path: str | os.PathLike | None = None, *, programs: bool = True) -> Path | None:
     """Turn on JAX's persistent compilation cache in ``path`` (default :func:`default_cache_dir`).
 
     A later process that compiles the same program (same model configuration, chunk length,
@@ -104,6 +128,13 @@ def enable_compilation_cache(path: str | os.PathLike | None = None) -> Path | No
     This sets process-wide JAX options (``jax_compilation_cache_dir`` and the thresholds, set
     to cache every program), so it is for applications to call; importing the package never
     does (the ``numpyro-shapes`` command line calls it unless ``--no-compile-cache``).
+
+    With ``programs=True`` (default) the package's fits are also kept there as traced programs
+    (``jax.export`` artefacts in the ``programs`` subfolder, module docstring of
+    ``numpyro_shapes._xla``), so a later process does not trace the model either: its first
+    fit of the paper's model then takes about a second instead of about four
+    (``docs/performance.md``). The files are named by a digest of the package's source, the jax
+    version and the fit's settings; a program is never reused across versions of either.
 
     Returns:
         The folder in use (created if missing), or ``None`` when ``path`` is ``None`` and
@@ -116,7 +147,231 @@ def enable_compilation_cache(path: str | os.PathLike | None = None) -> Path | No
     jax.config.update("jax_compilation_cache_dir", str(folder.resolve()))
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
     jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
+    _STORE["dir"] = (folder / STORED_PROGRAMS).resolve() if programs else None
     return folder.resolve()
+
+
+#: Subfolder of the compilation cache that holds the stored programs (module docstring).
+STORED_PROGRAMS = "programs"
+
+#: ``dir``: where :func:`jit` stores and finds programs (``None``: nowhere); ``loaded`` and
+#: ``stored``: the digests (file names) of the programs this process read and wrote.
+_STORE: dict = {"dir": None, "loaded": set(), "stored": set()}
+
+#: Stored programs of this process by digest: a :class:`_StoredProgram`, or ``None`` for a
+#: signature whose program could not be exported (it runs as a plain ``jax.jit`` function).
+_STORED: dict = {}
+_MAX_STORED = 64
+_STORE_LOCK = threading.RLock()
+
+
+class _StoredProgram:
+    """A program loaded from (or just written to) the store: its compiled call and output tree."""
+
+    __slots__ = ("call", "out_tree", "lapack")
+
+    def __init__(self, call: Callable, out_tree: Any, lapack: bool):
+        self.call, self.out_tree, self.lapack = call, out_tree, lapack
+
+
+@jax.tree_util.register_pytree_node_class
+class _CanonicalDist:
+    """A NumPyro Distribution as a pytree whose leaves come in the sorted order of its data
+    fields' names, and its other fields sorted likewise: NumPyro flattens a Distribution in the
+    iteration order of a set of names, which differs between processes (string hashing is
+    seeded per process), so the plain pytree would name and order a stored program's arguments
+    differently in a later process."""
+
+    def __init__(self, cls: type, names: tuple, values: tuple, aux: tuple):
+        self.cls, self.names, self.values, self.aux = cls, names, values, aux
+
+    def tree_flatten(self):
+        return self.values, (self.cls, self.names, self.aux)
+
+    @classmethod
+    def tree_unflatten(cls, meta, values):
+        return cls(meta[0], meta[1], tuple(values), meta[2])
+
+
+def _is_distribution(x: Any) -> bool:
+    mod = sys.modules.get("numpyro.distributions")
+    return mod is not None and isinstance(x, mod.Distribution)
+
+
+def _canonical(tree: Any) -> Any:
+    """``tree`` with every Distribution (at any depth) as a :class:`_CanonicalDist`."""
+
+    def conv(x):
+        if not _is_distribution(x):
+            return x
+        data, aux = x.tree_flatten()
+        cls = type(x)
+        data = sorted(zip(cls.gather_pytree_data_fields(), data), key=lambda p: p[0])
+        aux = tuple(sorted(zip(cls.gather_pytree_aux_fields(), aux), key=lambda p: p[0]))
+        return _CanonicalDist(cls, tuple(n for n, _ in data), tuple(_canonical(v) for _, v in data), aux)
+
+    return jax.tree_util.tree_map(conv, tree, is_leaf=_is_distribution)
+
+
+def _restored(tree: Any) -> Any:
+    """The inverse of :func:`_canonical`: each :class:`_CanonicalDist` as its Distribution."""
+
+    def back(x):
+        if not isinstance(x, _CanonicalDist):
+            return x
+        values, aux = dict(zip(x.names, (_restored(v) for v in x.values))), dict(x.aux)
+        return x.cls.tree_unflatten(tuple(aux[n] for n in x.cls.gather_pytree_aux_fields()),
+                                    tuple(values[n] for n in x.cls.gather_pytree_data_fields()))
+
+    return jax.tree_util.tree_map(back, tree, is_leaf=lambda x: isinstance(x, _CanonicalDist))
+
+
+@functools.cache
+def _package_digest() -> str:
+    """SHA-256 of the package's source files (their paths and bytes)."""
+    root = Path(__file__).resolve().parent
+    h = hashlib.sha256()
+    for f in sorted(root.rglob("*.py")):
+        h.update(str(f.relative_to(root)).encode())
+        h.update(f.read_bytes())
+    return h.hexdigest()
+
+
+def _signature_digest(store_key: str, tree: Any, leaves: list) -> str | None:
+    """The stored program's file name for these arguments, or ``None`` (a leaf without an
+    abstract value, e.g. a string: no stored program)."""
+    try:
+        typeof = getattr(jax, "typeof", None) or jax.core.get_aval  # jax.typeof: jax >= 0.4.36
+        avals = tuple((tuple(a.shape), str(a.dtype), bool(getattr(a, "weak_type", False))) for a in map(typeof, leaves))
+    except TypeError:
+        return None
+    import jaxlib
+
+    sig = (store_key, str(tree), avals, jax.__version__, jaxlib.__version__, jax.default_backend(), compiler_options(),
+           lapack_serialised(), bool(jax.config.jax_enable_x64), str(jax.config.jax_default_matmul_precision),
+           sys.version_info[:2], _package_digest())
+    return hashlib.sha256(repr(sig).encode()).hexdigest()[:40]
+
+
+def _stored_program(fun: Callable, store_key: str, tree: Any, leaves: list) -> _StoredProgram | None:
+    """The exported program of ``fun`` at these arguments: this process's, or loaded from the
+    store, or traced and exported now (and written to the store, where there is one). ``None``
+    where it cannot be exported (it then runs as a plain ``jax.jit`` function)."""
+    digest = _signature_digest(store_key, tree, leaves)
+    if digest is None:
+        return None
+    if digest in _STORED:
+        return _STORED[digest]
+    with _STORE_LOCK:
+        if digest in _STORED:
+            return _STORED[digest]
+        folder = _STORE["dir"] if _can_serialise() else None
+        path = None if folder is None else folder / f"{digest}.jaxexport"
+        program = _load_program(path) if path is not None and path.exists() else None
+        if program is not None:
+            _STORE["loaded"].add(digest)
+        else:
+            try:
+                program = _export_program(fun, tree, leaves, path)
+                if path is not None:
+                    _STORE["stored"].add(digest)
+            except _NotWritten as err:  # a read-only folder: this process keeps the program
+                program = err.program
+            except Exception:  # noqa: BLE001 - not exportable (e.g. a host callback): plain jax.jit
+                program = None
+        if len(_STORED) >= _MAX_STORED:  # the oldest goes (with its compiled executable)
+            _STORED.pop(next(iter(_STORED)))
+        _STORED[digest] = program
+        return program
+
+
+@functools.cache
+def _can_serialise() -> bool:
+    """Whether ``jax.export`` can serialise here (it needs the ``flatbuffers`` package)."""
+    import importlib.util
+
+    return importlib.util.find_spec("flatbuffers") is not None
+
+
+def _compiled_call(exported: Any) -> Callable:
+    opts = dict(compiler_options())
+    return jax.jit(exported.call, compiler_options=opts) if opts else jax.jit(exported.call)
+
+
+def _load_program(path: Path) -> _StoredProgram | None:
+    """A stored program read back (``None`` for an unreadable file, which is then written anew)."""
+    from jax import export
+
+    try:
+        record = _RecordUnpickler(io.BytesIO(path.read_bytes())).load()
+        exported = export.deserialize(bytearray(record["exported"]))
+    except Exception:  # noqa: BLE001 - a truncated or foreign file
+        return None
+    return _StoredProgram(_compiled_call(exported), record["out_tree"], bool(record["lapack"]))
+
+
+class _RecordUnpickler(pickle.Unpickler):
+    """Reads a stored program's record (a dict of bytes, a bool and the output's ``PyTreeDef``)
+    and refuses every other global: a file planted in a shared cache folder cannot make the
+    load call anything but JAX's pytree reconstruction and the package's own result classes."""
+
+    def find_class(self, module: str, name: str) -> Any:
+        pytree = (module.startswith("jaxlib.") or module.startswith("jax.")) and name in ("PyTreeDef", "default_registry")
+        ours = module == "numpyro_shapes" or module.startswith("numpyro_shapes.")
+        if not (pytree or ours):
+            raise pickle.UnpicklingError(f"a stored program names {module}.{name}")
+        found = super().find_class(module, name)
+        if ours and not isinstance(found, type):
+            raise pickle.UnpicklingError(f"a stored program names {module}.{name}, not a class")
+        return found
+
+
+def _export_program(fun: Callable, tree: Any, leaves: list, path: Path | None) -> _StoredProgram:
+    """Trace ``fun`` (through :func:`serialise_lapack` where :func:`lapack_serialised`), export
+    it, write it to ``path`` unless ``None`` (atomically: a temporary file renamed; a folder
+    that cannot be written is left alone) and return it."""
+    from jax import export
+
+    lapack: list = []
+    target = serialise_lapack(fun, lapack) if lapack_serialised() else fun
+    out_tree: list = []
+
+    def flat(*values):
+        args, kwargs = _restored(jax.tree_util.tree_unflatten(tree, values))
+        out, treedef = jax.tree_util.tree_flatten(target(*args, **kwargs))
+        out_tree.append(treedef)
+        return out
+
+    flat.__name__ = flat.__qualname__ = getattr(fun, "__name__", "flat")  # compilation logs name the fit
+    exported = export.export(jax.jit(flat))(*leaves)
+    if path is not None:
+        record = {"exported": bytes(exported.serialize()), "out_tree": out_tree[0], "lapack": bool(lapack)}
+        tmp = path.with_name(f"{path.name}.{os.getpid()}.{threading.get_ident()}.tmp")
+        try:
+            path.parent.mkdir(parents=True, exist_ok=True)
+            tmp.write_bytes(pickle.dumps(record))
+            os.replace(tmp, path)
+        except OSError:
+            raise _NotWritten(_StoredProgram(_compiled_call(exported), out_tree[0], bool(lapack))) from None
+    return _StoredProgram(_compiled_call(exported), out_tree[0], bool(lapack))
+
+
+class _NotWritten(Exception):
+    """An exported program whose file could not be written (the program is still usable)."""
+
+    def __init__(self, program: _StoredProgram):
+        super().__init__("stored program not written")
+        self.program = program
+
+
+def _run_stored(program: _StoredProgram, leaves: list) -> Any:
+    """Execute a stored program (one at a time, to the end, where its LAPACK calls need it)."""
+    if program.lapack and lapack_serialised():
+        with _LAPACK_EXECUTION:
+            out = jax.block_until_ready(program.call(*leaves))
+    else:
+        out = program.call(*leaves)
+    return jax.tree_util.tree_unflatten(program.out_tree, out)
 
 
 @functools.cache
@@ -254,7 +509,8 @@ def serialise_lapack(fun: Callable, seen: list | None = None) -> Callable:
     return run
 
 
-def jit(fun: Callable | None = None, *, inline_when_traced: bool = False, **jit_kwargs: Any) -> Callable:
+def jit(fun: Callable | None = None, *, inline_when_traced: bool = False, store_key: str | None = None,
+        **jit_kwargs: Any) -> Callable:
     """``jax.jit(fun, **jit_kwargs)`` compiled with :func:`compiler_options`.
 
     Usable as ``jit(f)``, ``jit(f, static_argnames=...)`` or as a decorator
@@ -266,9 +522,15 @@ def jit(fun: Callable | None = None, *, inline_when_traced: bool = False, **jit_
     eagerly, on concrete arrays (one render, one shear estimate): there the call is one compiled
     program per static setting, instead of one small program compiled and dispatched per
     operation.
+
+    ``store_key``: a string that, with the arguments' abstract signature, names the program
+    in the store of :func:`enable_compilation_cache` (module docstring): it must determine
+    everything ``fun`` closes over. ``None``: never stored. Not with ``jit_kwargs``.
     """
     if fun is None:
-        return lambda f: jit(f, inline_when_traced=inline_when_traced, **jit_kwargs)
+        return lambda f: jit(f, inline_when_traced=inline_when_traced, store_key=store_key, **jit_kwargs)
+    if store_key is not None and jit_kwargs:
+        raise TypeError("jit: store_key takes no jax.jit keyword arguments")
     plain = jax.jit(fun, **jit_kwargs)  # nested calls: traced into the outer program
     state: dict = {}  # "compiled": the jax.jit object; "serial": lapack_serialised() then
     lapack: list = []  # non-empty once a trace of the serialised program met a LAPACK call
@@ -278,6 +540,11 @@ def jit(fun: Callable | None = None, *, inline_when_traced: bool = False, **jit_
     def call(*args: Any, **kwargs: Any) -> Any:
         if any(isinstance(a, jax.core.Tracer) for a in jax.tree_util.tree_leaves((args, kwargs))):
             return fun(*args, **kwargs) if inline_when_traced else plain(*args, **kwargs)
+        if store_key is not None:
+            leaves, tree = jax.tree_util.tree_flatten(_canonical((args, kwargs)))
+            program = _stored_program(fun, store_key, tree, leaves)
+            if program is not None:
+                return _run_stored(program, leaves)
         if not state:
             with _LOCK:
                 if not state:

@@ -75,7 +75,7 @@ from ._xla import jit
 from .distributions import UniformDisk
 from .expansion import SPAN_ORDER, expected_mode_series, n_distinct_multi_indices
 from .errors import ShapesValueError, check_integer, check_positive, require_x64
-from .fit import MapFit, _fit_with, _freeze, _Ref, _split_distributions, gaussian_observation, map_chunks
+from .fit import MapFit, _fit_with, _freeze, _Ref, _split_distributions, _stable_key, gaussian_observation, map_chunks
 from .fit.api import _model_kwargs
 from .models import FREE_CHOICES
 from .render import gaussian_continuum
@@ -853,7 +853,7 @@ def _terms_runner(spec, order: int):
         def terms(flat, sigma, dists):
             return _terms_of_order(order, spec.model, unravel(flat), noise_sigma=sigma, **static, **dists)
 
-        fn = jit(jax.vmap(terms, in_axes=(0, 0, None)))
+        fn = jit(jax.vmap(terms, in_axes=(0, 0, None)), store_key=_stable_key(("bias_terms",) + key))
         if len(_TERM_RUNNERS) >= _MAX_TERM_RUNNERS:
             _TERM_RUNNERS.pop(next(iter(_TERM_RUNNERS)))
         _TERM_RUNNERS[key] = (spec.model, fn)  # holding the model keeps its id unique

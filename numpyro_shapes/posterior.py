@@ -45,7 +45,7 @@ from numpyro.infer.util import log_density
 from ._autodiff import value_grad_hessian
 from ._xla import jit
 from .errors import ShapesShapeError, ShapesValueError, check_positive, require_x64
-from .fit import FitSpec, FitStatus, MapFit, _abstract_sites, _freeze, _Ref, default_threads, fit_map, map_chunks
+from .fit import FitSpec, FitStatus, MapFit, _abstract_sites, _freeze, _Ref, _stable_key, default_threads, fit_map, map_chunks
 from .fit.api import _model_kwargs, prepare
 
 __all__ = [
@@ -591,7 +591,7 @@ def _sampler(method: str, model, kwargs: dict, settings: dict, flat: _Flat):
             chunk = jax.vmap(per_galaxy, in_axes=(0, 0, 0, 0, 0, None))
         if len(_RUNNERS) >= _MAX_RUNNERS:
             _RUNNERS.pop(next(iter(_RUNNERS)))
-        _RUNNERS[cache_key] = jit(chunk)
+        _RUNNERS[cache_key] = jit(chunk, store_key=_stable_key(("posterior",) + cache_key))
     return _RUNNERS[cache_key]
 
 

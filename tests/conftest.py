@@ -16,6 +16,7 @@ mappings; ``hierarchical.shear_posterior`` no longer uses it (``docs/hierarchica
 import os
 import shutil
 import tempfile
+from pathlib import Path
 
 import jax
 import pytest
@@ -44,6 +45,11 @@ def pytest_configure(config):
         os.environ["NUMPYRO_SHAPES_COMPILE_CACHE"] = path
         jax.config.update("jax_compilation_cache_dir", path)
         jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
+        # and the fits' traced programs (numpyro_shapes._xla, "Stored programs"): a program
+        # that one worker traced and exported is loaded by the other, not traced again
+        from numpyro_shapes import _xla
+
+        _xla._STORE["dir"] = Path(path) / _xla.STORED_PROGRAMS
 
 
 def _cache_wanted(config) -> bool:

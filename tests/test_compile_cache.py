@@ -102,3 +102,119 @@ def test_import_changes_nothing_and_a_second_process_loads_the_program(tmp_path)
     assert runs[0]["folder"] == str((tmp_path / "cache").resolve())
     assert any((tmp_path / "cache").iterdir())
     assert runs[0]["hits"] == 0 and runs[1]["hits"] >= 1
+
+
+def _hash_seeds_with_two_orders() -> tuple[str, str]:
+    """Two ``PYTHONHASHSEED`` values under which a set of NumPyro's field names ``{"loc",
+    "scale"}`` iterates in different orders (so a Normal flattens its parameters differently)."""
+    seen = {}
+    for seed in range(64):
+        order = subprocess.run([sys.executable, "-c", "print(tuple({'loc', 'scale'}))"], capture_output=True, text=True,
+                               env={**os.environ, "PYTHONHASHSEED": str(seed)}, check=True).stdout.strip()
+        seen.setdefault(order, str(seed))
+        if len(seen) == 2:
+            return tuple(seen.values())
+    raise AssertionError("no two hash seeds give different set orders")
+
+
+def test_a_later_process_runs_the_stored_fit_without_tracing_the_model(tmp_path):
+    """``enable_compilation_cache`` also keeps the fit's traced program (``jax.export``): a later
+    process, whose string hashing (and so NumPyro's order of a Distribution's fields) differs,
+    finds it, runs it without tracing the model, and gets the same bits as the first process
+    and as a process without the store (the program exported in memory only)."""
+    script = f"""
+        import hashlib, json, os
+        import jax
+        jax.config.update("jax_enable_x64", True)
+        import jax.numpy as jnp
+        import numpy as np
+        import numpyro.distributions as dist
+        import numpyro_shapes as ns
+        from numpyro_shapes import _xla
+        traced = []
+        jax.monitoring.register_event_duration_secs_listener(
+            lambda e, d, **k: traced.append(str(k.get("fun_name"))) if e.endswith("jaxpr_trace_duration") else None)
+        ns.enable_compilation_cache({str(tmp_path / "cache")!r})
+        flux = float(ns.render.flux_from_peak(jnp.array([0.3, 0.0]), 1.2))
+        st = ns.sims.noisy_stamps(jax.random.PRNGKey(0), jnp.tile(jnp.array([0.3, 0.0]), (8, 1)), snr=20.0)
+        # a traced prior of two fields (loc, scale), one of one field, and the fast path
+        kw = dict(flux=dist.Normal(jnp.asarray(flux), jnp.asarray(0.2 * flux)), prior=ns.EllipticityPrior(0.3), method="fast")
+
+        def fit():
+            got = ns.fit_map(ns.galaxy_model, st.image, noise_sigma=st.noise_sigma, **kw)
+            assert int(got.converged.sum()) == 8
+            return [np.asarray(a) for a in (got.flat, got.hessian, got.status, got.log_density)]
+
+        first = fit()
+        out = {{"digest": hashlib.sha256(b"".join(a.tobytes() for a in first)).hexdigest(), "traced": traced.count("fast_fit"),
+               "stored": len(_xla._STORE["stored"]), "loaded": len(_xla._STORE["loaded"])}}
+        if os.environ.get("ALSO_PLAIN"):
+            _xla._STORE["dir"] = None  # the store off, and this process's programs forgotten
+            _xla._STORED.clear()
+            again = fit()
+            out["plain"] = hashlib.sha256(b"".join(a.tobytes() for a in again)).hexdigest()
+            out["traced"] = [out["traced"], traced.count("fast_fit")]
+        print(json.dumps(out))
+    """
+    seed_a, seed_b = _hash_seeds_with_two_orders()
+    first = _run(script, _clean_env(PYTHONHASHSEED=seed_a, ALSO_PLAIN="1"))
+    later = _run(script, _clean_env(PYTHONHASHSEED=seed_b))
+    assert first["stored"] == 1 and first["loaded"] == 0 and first["traced"] == [1, 2]
+    assert later["loaded"] == 1 and later["stored"] == 0 and later["traced"] == 0
+    assert later["digest"] == first["digest"] == first["plain"]
+    assert len(list((tmp_path / "cache" / "programs").iterdir())) == 1
+
+
+def test_only_the_packages_own_functions_name_a_stored_program():
+    """A cache key naming a user's function (or any object known by identity) has no stable
+    name, so its program is never stored; the package's module-level models have one, and a
+    Distribution is named by its fields, whatever order NumPyro flattens them in."""
+    import jax.numpy as jnp
+    import numpyro.distributions as dist
+
+    from numpyro_shapes.fit.runners import _freeze, _Ref, _stable_key
+
+    def my_model(image=None, noise_sigma=None):
+        pass
+
+    assert _stable_key((_Ref(ns.galaxy_model), _freeze({"flux": 2.0}))).startswith("(fn:numpyro_shapes.models.galaxy_model,")
+    assert _stable_key((_Ref(my_model), _freeze({}))) is None
+    assert _stable_key((_Ref(ns.galaxy_model), _freeze({"f": object()}))) is None
+    a = _freeze(dist.Normal(1.0, 2.0))
+    assert a == ("dist", "numpyro.distributions.continuous.Normal", (("loc", ("float", 1.0)), ("scale", ("float", 2.0))), a[3])
+    assert _stable_key(_freeze(dist.LogNormal(jnp.zeros(()), 0.5))) is not None
+
+
+def test_canonical_distributions_restore_the_same_distribution():
+    import jax
+    import jax.numpy as jnp
+    import numpyro.distributions as dist
+
+    from numpyro_shapes._xla import _canonical, _restored
+
+    d = {"c": dist.Normal(jnp.zeros(2), jnp.array([2.0, 3.0])).to_event(1), "x": jnp.ones(3)}
+    c = _canonical(d)
+    assert c["c"].names == ("base_dist",) and c["c"].values[0].names == ("loc", "scale")
+    back = _restored(jax.tree_util.tree_unflatten(*reversed(jax.tree_util.tree_flatten(c))))
+    assert isinstance(back["c"], dist.Independent) and back["c"].event_shape == (2,)
+    assert jnp.array_equal(back["c"].base_dist.scale, jnp.array([2.0, 3.0])) and jnp.array_equal(back["x"], d["x"])
+
+
+def test_a_stored_record_naming_anything_else_is_not_loaded(tmp_path):
+    """A file in the store that names a global other than JAX's pytree reconstruction or a
+    class of the package is refused (``None``: the program is traced and written anew)."""
+    import pickle
+
+    from numpyro_shapes import _xla
+
+    class Evil:
+        def __reduce__(self):
+            return (os.system, ("echo pwned",))
+
+    bad = tmp_path / "x.jaxexport"
+    bad.write_bytes(pickle.dumps({"exported": b"", "out_tree": Evil(), "lapack": False}))
+    assert _xla._load_program(bad) is None
+    with pytest.raises(pickle.UnpicklingError, match="posix.system|os.system|nt.system"):
+        import io
+
+        _xla._RecordUnpickler(io.BytesIO(bad.read_bytes())).load()

@@ -64,7 +64,7 @@ from .problem import _spec_of, _unwrap_normal  # noqa: F401
 from .results import GalaxyFit  # noqa: F401
 from .robust import RobustSettings, StartEnd, Starts, _fit_from_start, _fit_pick, _fit_starts, _group_size, _robust_batch  # noqa: F401
 from .runners import _FIXED_SCALE, _MAX_RUNNERS, _RUNNERS, _check_fixed_scale, _freeze, _Ref, _runner  # noqa: F401
-from .runners import _split_distributions  # noqa: F401
+from .runners import _split_distributions, _stable_key  # noqa: F401
 from .status import Diagnosis, _status  # noqa: F401
 
 __all__ = [

@@ -14,6 +14,8 @@ caches from inside the garbage collector.
 
 from __future__ import annotations
 
+import hashlib
+import sys
 from functools import partial
 from typing import Any, Callable
 
@@ -52,7 +54,7 @@ def _freeze(obj: Any) -> Any:
     if obj is None or isinstance(obj, (str, bool, int, float, complex)):
         return (type(obj).__name__, obj)
     if isinstance(obj, tuple) and hasattr(obj, "_asdict"):  # a NamedTuple, e.g. a path's settings
-        return ("namedtuple", type(obj).__qualname__, _freeze(obj._asdict()))
+        return ("namedtuple", _type_name(obj), _freeze(obj._asdict()))
     if isinstance(obj, (tuple, list)):
         return ("seq", tuple(_freeze(o) for o in obj))
     if isinstance(obj, dict):
@@ -63,11 +65,63 @@ def _freeze(obj: Any) -> Any:
         a = np.asarray(obj)
         return ("array", a.shape, str(a.dtype), a.tobytes())
     if isinstance(obj, numpyro.distributions.Distribution):
-        leaves, treedef = jax.tree_util.tree_flatten(obj)
-        return ("dist", type(obj).__qualname__, str(treedef), tuple(_freeze(v) for v in leaves))
+        # by field name: NumPyro flattens the fields in the order of a set, which differs between
+        # processes, and the fingerprint must name the same program in every process (_stable_key)
+        cls = type(obj)
+        data, aux = obj.tree_flatten()
+        return ("dist", _type_name(obj), _named(cls.gather_pytree_data_fields(), data), _named(cls.gather_pytree_aux_fields(), aux))
+    leaves, treedef = jax.tree_util.tree_flatten(obj)
+    if not (len(leaves) == 1 and leaves[0] is obj):  # another registered pytree, e.g. a Transform
+        return ("pytree", _type_name(obj), str(treedef), tuple(_freeze(v) for v in leaves))
     if callable(obj):
         return ("callable", _Ref(obj))
     return ("id", _Ref(obj))
+
+
+def _named(names: tuple, values: tuple) -> tuple:
+    return tuple(sorted(((str(n), _freeze(v)) for n, v in zip(names, values)), key=lambda p: p[0]))
+
+
+def _type_name(obj: Any) -> str:
+    return f"{type(obj).__module__}.{type(obj).__qualname__}"
+
+
+def _package_function(obj: Any) -> str | None:
+    """``module.name`` of a module-level function of this package (found again by that name in a
+    later process, its code in the package's source digest), else ``None``."""
+    mod, name = getattr(obj, "__module__", None) or "", getattr(obj, "__qualname__", None) or ""
+    if not (mod == "numpyro_shapes" or mod.startswith("numpyro_shapes.")) or "<" in name:
+        return None
+    found = sys.modules.get(mod)
+    for part in name.split("."):
+        found = getattr(found, part, None)
+    return f"{mod}.{name}" if found is obj else None
+
+
+def _stable_key(key: Any) -> str | None:
+    """A compiled fit's cache key as a string that names the same program in any process (for
+    the store of :func:`~numpyro_shapes.enable_compilation_cache`), or ``None`` where the key
+    holds an object known only by its identity: a user's model or any other callable, which a
+    later process could not be sure to find unchanged."""
+
+    def text(obj: Any) -> str:
+        if isinstance(obj, _Ref):
+            name = _package_function(obj.obj)
+            if name is None:
+                raise LookupError
+            return f"fn:{name}"
+        if isinstance(obj, tuple):
+            return "(" + ",".join(text(o) for o in obj) + ")"
+        if isinstance(obj, bytes):
+            return "b:" + hashlib.sha256(obj).hexdigest()
+        if obj is None or isinstance(obj, (str, bool, int, float, complex)):
+            return repr(obj)
+        raise LookupError
+
+    try:
+        return text(key)
+    except LookupError:
+        return None
 
 
 def _split_distributions(kwargs: dict) -> tuple[dict, dict]:
@@ -119,7 +173,7 @@ def _runner(model: Callable, kwargs: dict, settings: RobustSettings | FastSettin
             old = next(iter(_RUNNERS))
             _RUNNERS.pop(old)
             _WARM.difference_update({w for w in _WARM if w[0] == old})  # a new jit object traces again
-        _RUNNERS[key] = jit(robust_fit if method == "robust" else fast_fit)
+        _RUNNERS[key] = jit(robust_fit if method == "robust" else fast_fit, store_key=_stable_key(key))
     return Runner(key, _RUNNERS[key], traced, plan)
 
 

@@ -134,7 +134,8 @@ def _evaluator(kind: str, free: str, with_shear: bool) -> Callable:
         (_, t), (d, _) = jax.jvp(lensed, (jnp.zeros_like(x),), (jnp.ones_like(x),))
         return t, d  # only the six terms' tangents are used: the rest is dead code to XLA
 
-    return jit(jax.vmap(one, in_axes=(0, None)))
+    # the program is that of (kind, free, with_shear) and the module's constants: a stored program
+    return jit(jax.vmap(one, in_axes=(0, None)), store_key=f"reproduce.analytic._evaluator:{kind}:{free}:{with_shear}")
 
 
 def _run(fn: Callable, xs: np.ndarray, sigma: float, chunk: int, bar) -> tuple:

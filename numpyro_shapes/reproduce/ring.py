@@ -188,7 +188,7 @@ def _stamp_maker() -> Callable:
             scale = FLUX0 / flux
             return (clean + sigma * nz) * scale[:, None, None], sigma * scale, e_true
 
-        _STAMP_MAKERS[order] = jit(make)
+        _STAMP_MAKERS[order] = jit(make, store_key=f"reproduce.ring._stamp_maker:{order}")
     return _STAMP_MAKERS[order]
 
 
@@ -215,7 +215,7 @@ def bias_evaluator(prior_sigma: float | None) -> Callable[[jax.Array, jax.Array]
     if key not in _EVALUATORS:
         # one compilation for every prior width: sigma_e is an argument, not a constant
         if (key is None) not in _BIAS_JIT:
-            _BIAS_JIT[key is None] = jit(jax.vmap(_bias_one, in_axes=(0, 0, None)))
+            _BIAS_JIT[key is None] = jit(jax.vmap(_bias_one, in_axes=(0, 0, None)), store_key="reproduce.ring._bias_one")
         fn = _BIAS_JIT[key is None]
         sigma_e = None if key is None else jnp.asarray(key, dtype=jnp.float64)
         _EVALUATORS[key] = lambda e, s: fn(e, s, sigma_e)

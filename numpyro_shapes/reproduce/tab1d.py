@@ -79,7 +79,7 @@ from .._xla import jit
 from ..bias import PixelSums, second_order_gaussian
 from ..distributions import EllipticityPrior1D
 from ..errors import ShapesShapeError, ShapesValueError, check_positive, require_x64
-from ..fit import FitStatus
+from ..fit import FitStatus, _freeze, _stable_key
 from ..render import gaussian_image, quad_order_for
 from .. import sims
 
@@ -142,7 +142,8 @@ def taylor_coefficients(nodes: jax.Array, component: int, setup: sims.Setup, qua
         y0, ys = jet.jet(f, (x,), ((jnp.ones_like(x),) + (jnp.zeros_like(x),) * (order - 1),))
         return jnp.stack([y0, *ys]) / fact[:, None]
 
-    return jit(jax.vmap(one))(jnp.asarray(nodes, dtype=jnp.float64))
+    key = _stable_key(_freeze(("reproduce.tab1d.taylor_coefficients", component, setup, quad_order, order)))
+    return jit(jax.vmap(one), store_key=key)(jnp.asarray(nodes, dtype=jnp.float64))
 
 
 def _default_quad_order(component: int, setup: sims.Setup, e_max: float) -> int:
