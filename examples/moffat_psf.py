@@ -2,8 +2,9 @@
 Gaussian mixture (``numpyro_shapes.psf.fit_psf_image``), then fit the galaxies' shapes with that
 mixture as the model's PSF (``galaxy_model(psf=...)``).
 
-The PSF image is GalSim's ``Moffat(beta=3.5, fwhm=...)`` drawn with the pixel (a star); the fitted
-mixture is the PSF before the pixel, which the model convolves with the galaxy before integrating
+The PSF image is GalSim's ``Moffat(beta=3.5, fwhm=...)`` drawn with the pixel (a star), with pixel
+noise and a cosmic ray, fitted with its inverse-variance map (``weight=``, zero on the cosmic
+ray: a bad pixel does not count); the fitted mixture is the PSF before the pixel, which the model convolves with the galaxy before integrating
 each pixel exactly. ``size`` is the circularised half-light radius (``docs/realistic.md``).
 Needs GalSim (a test dependency).
 
@@ -22,21 +23,28 @@ from numpyro_shapes.psf import PSF_RESIDUAL_LIMIT, fit_psf_image
 
 
 def main(n: int = 4, snr: float = 20.0, hlr: float = 1.5, fwhm: float = 2.0, beta: float = 3.5, shape=(24, 24),
-         psf_shape=(32, 32), n_components: int = 3, method: str = "fast", seed: int = 0, **fit_options) -> dict:
+         psf_shape=(32, 32), n_components: int = 3, method: str = "fast", seed: int = 0, star_snr: float = 3000.0,
+         **fit_options) -> dict:
     """Simulate ``n`` exponential galaxies (half-light radius ``hlr`` px) convolved with a Moffat
-    PSF (``beta``, ``fwhm`` px) at S/N ``snr``, fit the PSF image, then each galaxy's ellipticity
-    (MLE, size and flux fixed at the truth). ``fit_options`` go to :func:`~numpyro_shapes.fit_map`.
+    PSF (``beta``, ``fwhm`` px) at S/N ``snr``, fit the PSF image (a star at S/N ``star_snr``
+    with a cosmic ray, masked by its weight map), then each galaxy's ellipticity (MLE, size and
+    flux fixed at the truth). ``fit_options`` go to :func:`~numpyro_shapes.fit_map`.
 
     Returns a dict with the true ellipticities, the PSF fit (:class:`~numpyro_shapes.psf.PSFFit`),
     the galaxy fit (:class:`~numpyro_shapes.MapFit`), the clean stamps and the noise level.
     """
     moffat = galsim.Moffat(beta=beta, fwhm=fwhm)
-    star = moffat.drawImage(nx=psf_shape[1], ny=psf_shape[0], scale=1.0)  # a star: PSF x pixel
-    psf_fit = fit_psf_image(star, n_components=n_components)
+    rng = np.random.default_rng(seed)
+    star = moffat.drawImage(nx=psf_shape[1], ny=psf_shape[0], scale=1.0).array  # a star: PSF x pixel
+    star_sigma = float(np.sqrt(np.sum(star**2))) / star_snr
+    star = star + star_sigma * rng.standard_normal(star.shape)
+    weight = np.full(star.shape, 1.0 / star_sigma**2)
+    star[2, psf_shape[1] - 4] += 5.0 * star.max()  # a cosmic ray in the wing ...
+    weight[2, psf_shape[1] - 4] = 0.0  # ... which the star's mask leaves out
+    psf_fit = fit_psf_image(star, n_components=n_components, weight=weight)
     print(f"PSF: {n_components} Gaussians, max |model - star| = {psf_fit.residual:.1e} of the peak "
           f"(limit {PSF_RESIDUAL_LIMIT:g}), converged: {psf_fit.converged}")
 
-    rng = np.random.default_rng(seed)
     ang = rng.uniform(0.0, np.pi, n)
     mod = rng.uniform(0.1, 0.5, n)
     e_true = np.stack([mod * np.cos(2 * ang), mod * np.sin(2 * ang)], axis=1)

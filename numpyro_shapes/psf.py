@@ -310,17 +310,21 @@ def _levenberg_marquardt(residual, theta0, maxiter, ftol):
 def _solver(ny: int, nx: int, lay: _Layout, order: int):
     """The compiled image fit for one stamp shape, parameter layout and quadrature order."""
 
-    def run(theta0, target, center, maxiter, ftol):
+    def run(theta0, target, center, maxiter, ftol, weight):
+        # weight: the relative weights w~ of fit_psf_image (ones without a weight map, which
+        # leaves every term as it is: a product with 1 is exact); used: the pixels with w~ > 0
+        root, used = jnp.sqrt(weight), (weight > 0).astype(target.dtype)
+
         def model(theta):
             b, covs, centers = _unpack(theta, lay, center)
             return _render(b, covs, centers, ny, nx, order)
 
         def residual(theta):
             m = model(theta)
-            return jnp.concatenate([(m - target).reshape(-1), (jnp.sum(m) - jnp.sum(target))[None]])
+            return jnp.concatenate([(root * (m - target)).reshape(-1), (jnp.sum(used * m) - jnp.sum(target))[None]])
 
         s = _levenberg_marquardt(residual, theta0, maxiter, ftol)
-        return s.theta, s.it, s.done, s.r[:-1].reshape(ny, nx) + target
+        return s.theta, s.it, s.done, model(s.theta)
 
     return jit(run)
 
@@ -375,11 +379,11 @@ def _adaptive_moments(img: np.ndarray, iterations: int = 40) -> tuple[np.ndarray
     return mu, (vecs * vals) @ vecs.T
 
 
-def _start_amplitudes(img: np.ndarray, mu: np.ndarray, covs: np.ndarray) -> np.ndarray:
+def _start_amplitudes(img: np.ndarray, mu: np.ndarray, covs: np.ndarray, used: np.ndarray | None = None) -> np.ndarray:
     r"""Linear least squares for the amplitudes of Gaussians of given shapes (the fit's start):
-    each pixel-integrated component approximated by $\mathcal N(\mathbf x_i; oldsymbol\mu,
-    P_j + 	frac1{12}\mathbb 1)$ at the pixel centres; amplitudes below $10^{-3}$ of the largest
-    raised to it."""
+    each pixel-integrated component approximated by $\mathcal N(\mathbf x_i; \boldsymbol\mu,
+    P_j + \tfrac1{12}\mathbb 1)$ at the pixel centres; amplitudes below $10^{-3}$ of the largest
+    raised to it. ``used``: the pixels that count (default all)."""
     ny, nx = img.shape
     y, x = np.mgrid[0:ny, 0:nx] + 0.5
     dx, dy = (x - mu[0]).ravel(), (y - mu[1]).ravel()
@@ -390,7 +394,8 @@ def _start_amplitudes(img: np.ndarray, mu: np.ndarray, covs: np.ndarray) -> np.n
         q = inv[0, 0] * dx * dx + 2.0 * inv[0, 1] * dx * dy + inv[1, 1] * dy * dy
         basis.append(np.exp(-0.5 * q) / (2.0 * np.pi * np.sqrt(np.linalg.det(c))))
     a = np.stack(basis, axis=1)
-    b = np.linalg.lstsq(a, img.ravel(), rcond=None)[0]
+    rows = np.ones(img.size, bool) if used is None else np.asarray(used, bool).ravel()
+    b = np.linalg.lstsq(a[rows], img.ravel()[rows], rcond=None)[0]
     if not (np.all(np.isfinite(b)) and np.max(b) > 0):
         return np.full(len(covs), 1.0 / len(covs))
     return np.maximum(b, 1e-3 * np.max(b))
@@ -421,17 +426,20 @@ class _Run(NamedTuple):
     iterations: int
 
 
-def _fit_from(d: np.ndarray, mu: np.ndarray, covs0: np.ndarray, lay: _Layout, maxiter: int, ftol: float) -> _Run:
+def _fit_from(d: np.ndarray, mu: np.ndarray, covs0: np.ndarray, lay: _Layout, maxiter: int, ftol: float,
+              weight: np.ndarray) -> _Run:
     """Levenberg–Marquardt from one start, continued at a higher quadrature order while the
-    solution is narrower than the order it was fitted with allows."""
+    solution is narrower than the order it was fitted with allows (``weight``: the relative
+    pixel weights, zero where a pixel does not count)."""
     ny, nx = d.shape
     n = lay.n
-    theta = _pack(_start_amplitudes(d, mu, covs0), covs0, np.broadcast_to(mu, (n, 2)), lay)
+    used = weight > 0
+    theta = _pack(_start_amplitudes(d, mu, covs0, used), covs0, np.broadcast_to(mu, (n, 2)), lay)
     order = _order_for(covs0)
-    target, cen = jnp.asarray(d), jnp.asarray(mu)
+    target, cen, w = jnp.asarray(d), jnp.asarray(mu), jnp.asarray(weight)
     iterations = 0
     while True:
-        theta, it, conv, model = _solver(ny, nx, lay, order)(jnp.asarray(theta), target, cen, maxiter, ftol)
+        theta, it, conv, model = _solver(ny, nx, lay, order)(jnp.asarray(theta), target, cen, maxiter, ftol, w)
         iterations += int(it)
         b, covs, centers = (np.asarray(v) for v in _unpack(jnp.asarray(theta), lay, cen))
         need = _order_for(covs) if np.all(np.isfinite(covs)) else order
@@ -439,8 +447,8 @@ def _fit_from(d: np.ndarray, mu: np.ndarray, covs0: np.ndarray, lay: _Layout, ma
             break
         order = need
     model = np.asarray(model)
-    diff = model - d
-    cost = float(np.sum(diff * diff) + np.sum(diff) ** 2)
+    diff = np.where(used, model - d, 0.0)
+    cost = float(np.sum(weight * diff * diff) + np.sum(diff) ** 2)
     return _Run(b, covs, centers, model, cost if np.isfinite(cost) else math.inf, bool(conv), iterations)
 
 
@@ -455,6 +463,7 @@ def fit_psf_image(
     ftol: float = 1e-12,
     width_factors: Sequence[float] | None = None,
     residual_limit: float = PSF_RESIDUAL_LIMIT,
+    weight: Any = None,
 ) -> PSFFit:
     r"""Fit a sum of elliptical Gaussians, integrated over the pixels, to a PSF image.
 
@@ -462,8 +471,14 @@ def fit_psf_image(
     pixel) is normalised to unit sum, $d = D / \sum_i D_i$, and with the model pixels
     $m_i(\theta) = \sum_{j=1}^{L} b_j \int_{\text{pixel } i} \mathcal N(\mathbf x;\ \mathbf c_j,\ P_j)\,d^2x$
 
-    $$\min_\theta\ \sum_i \big[m_i(\theta) - d_i\big]^2 + \Big[\sum_i m_i(\theta) - 1\Big]^2$$
+    $$\min_\theta\ \sum_i \tilde w_i\big[m_i(\theta) - d_i\big]^2 + \Big[\sum_{i:\,w_i>0} m_i(\theta) - 1\Big]^2$$
 
+    with $\tilde w_i = 1$ without a ``weight`` map, else $\tilde w_i = w_i / \bar w$, the map
+    divided by its mean over the pixels that count (a scale-free weighting: uniform weights are
+    the unweighted fit; for a noisy star with $w_i = 1/\sigma_i^2$ the weighted least squares
+    is the maximum-likelihood mixture under Gaussian pixel noise), and $d$ normalised over
+    those pixels. A pixel of weight 0 (a cosmic ray, a neighbour, a bad column) does not count;
+    its value may be NaN. It
     is solved by Levenberg–Marquardt on forward-mode Jacobians of the exact pixel integrals
     (:func:`~numpyro_shapes.render.gaussian_image_cov`), in
     $\theta = (\log b_j,\ \log\ell_{11,j},\ \ell_{21,j},\ \log\ell_{22,j},\ \mathbf c)$ with
@@ -504,20 +519,24 @@ def fit_psf_image(
         width_factors: one start's $f_j$ (``n_components`` of them); default two starts,
             log-spaced over $[0.4, 5]$ and $[0.3, 10]$ (1 for one component).
         residual_limit: a fit whose ``residual`` exceeds this warns.
+        weight: optional ``(ny, nx)`` inverse-variance map $w_i \ge 0$ of the image (0: the
+            pixel does not count); default: every pixel, equal weights.
 
     Returns:
         :class:`PSFFit`: the mixture (amplitudes normalised to unit sum; offsets from the stamp
         centre, so that ``psf_image(fit.psf, fit.flux, shape=image.shape)`` reproduces the
-        image), ``residual`` $= \max_i|m_i - d_i| / \max_i d_i$, ``rms_residual``,
-        ``converged``, ``flux``.
+        image), ``residual`` $= \max_i|m_i - d_i| / \max_i d_i$ and ``rms_residual`` (over the
+        pixels that count), ``converged``, ``flux``.
 
     Warns:
         PSFFitWarning: ``residual > residual_limit`` or the optimiser did not converge.
 
     Raises:
         ShapesShapeError: ``image`` not 2-D or empty; ``center`` not ``(x, y)``.
-        ShapesValueError: NaN/inf pixels, a total flux <= 0, ``n_components`` < 1,
-            ``maxiter`` < 1, a bad ``pixel_scale``, ``width_factors`` or ``residual_limit``.
+        ShapesValueError: NaN/inf pixels (where they count), a total flux <= 0,
+            ``n_components`` < 1, ``maxiter`` < 1, a bad ``pixel_scale``, ``width_factors``,
+            ``residual_limit`` or ``weight`` (NaN, negative, or no positive weight).
+        ShapesShapeError: also a ``weight`` map of another shape than the image.
         ShapesPrecisionError: x64 is off.
     """
     require_x64("fit_psf_image")
@@ -526,7 +545,20 @@ def fit_psf_image(
         raise ShapesShapeError(f"image must be 2-D (image[y, x]), got shape {img.shape}")
     if img.size == 0:
         raise ShapesShapeError(f"image must not be empty, got shape {img.shape}")
-    check_finite("image", img)
+    if weight is None:
+        w = np.ones(img.shape)
+    else:
+        w = np.asarray(weight, dtype=np.float64)
+        if w.shape != img.shape:
+            raise ShapesShapeError(f"weight must have the image's shape {img.shape} (an inverse-variance map), got {w.shape}")
+        check_finite("weight", w)
+        if np.any(w < 0) or not np.any(w > 0):
+            raise ShapesValueError("weight must be >= 0 everywhere (0: a pixel that does not count) with at least one "
+                                   f"positive value; got min {w.min()!r}, max {w.max()!r}")
+    used = w > 0
+    check_finite("image", img[used] if weight is not None else img)
+    img = np.where(used, img, 0.0)
+    w = w / np.mean(w[used])
     total = float(img.sum())
     if not total > 0:
         raise ShapesValueError(f"image must have a total flux > 0 (a PSF image), got sum {total!r}")
@@ -553,13 +585,13 @@ def fit_psf_image(
     lay = _Layout(n, bool(not common_center), center is not None)
     best = None
     for factors in starts:
-        run = _fit_from(d, mu, factors[:, None, None] * cov[None], lay, maxiter, ftol)
+        run = _fit_from(d, mu, factors[:, None, None] * cov[None], lay, maxiter, ftol, w)
         if best is None or run.cost < best.cost or not np.isfinite(best.cost):
             best = run
     b, covs, centers, model, conv, iterations = best.b, best.covs, best.centers, best.model, best.converged, best.iterations
     finite = bool(np.isfinite(best.cost) and np.all(np.isfinite(covs)) and np.all(np.isfinite(b)))
     peak = float(d.max())
-    diff = model - d
+    diff = (model - d)[used]
     residual = float(np.max(np.abs(diff)) / peak) if finite else math.inf
     rms = float(np.sqrt(np.mean(diff * diff)) / peak) if finite else math.inf
     converged = bool(conv) and finite

@@ -148,6 +148,41 @@ def test_fit_recovers_a_sum_of_elliptical_gaussians():
     np.testing.assert_allclose(np.sum(np.asarray(cen.amplitudes)[:, None] * np.asarray(cen.offsets), axis=0), 0.0, atol=1e-14)
 
 
+def test_weight_map_leaves_out_bad_pixels_and_uniform_weights_change_nothing():
+    """A star with a cosmic ray and a NaN pixel: with weight 0 there (and unequal inverse
+    variances elsewhere) the fit returns the components of the clean star, as the unweighted fit
+    of the clean star does; without the weight map the cosmic ray spoils the fit (a component
+    goes to it and the flux is off by a quarter, with a residual below the warning limit).
+    Uniform weights, at any scale, are the unweighted fit."""
+    clean = _gaussian_sum().array
+    peak = clean.max()
+    hit = clean.copy()
+    hit[5, 17] += 3.0 * peak  # a cosmic ray in the wing
+    hit[20, 4] = np.nan
+    w = np.random.default_rng(3).uniform(0.5, 2.0, STAMP)
+    w[5, 17] = w[20, 4] = 0.0
+    fit = fit_psf_image(hit, n_components=3, common_center=False, weight=w)
+    ref = fit_psf_image(clean, n_components=3, common_center=False)
+    assert fit.converged and fit.residual <= 1e-8
+    order, oref = (np.argsort(np.trace(np.asarray(f.psf.covariances), axis1=1, axis2=2)) for f in (fit, ref))
+    np.testing.assert_allclose(np.asarray(fit.psf.covariances)[order], _true_covariances(), rtol=1e-7, atol=1e-8)
+    np.testing.assert_allclose(np.asarray(fit.psf.amplitudes)[order], np.asarray(ref.psf.amplitudes)[oref], rtol=1e-7)
+    np.testing.assert_allclose(fit.flux, ref.flux, rtol=1e-8)
+    spoiled = fit_psf_image(np.nan_to_num(hit), n_components=3, common_center=False)
+    assert abs(spoiled.flux - ref.flux) > 0.1 * ref.flux  # a component spent on the cosmic ray
+    uniform = fit_psf_image(clean, n_components=3, common_center=False, weight=np.full(STAMP, 7.0))
+    for a, b in zip(jax.tree_util.tree_leaves(uniform.psf), jax.tree_util.tree_leaves(ref.psf)):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-12, atol=1e-14)
+    # bad weight maps name the argument
+    with pytest.raises(ShapesShapeError, match="weight must have the image's shape"):
+        fit_psf_image(clean, weight=np.ones((3, 3)))
+    for bad in (-w, np.zeros(STAMP), np.where(w > 1, np.nan, w)):
+        with pytest.raises(ShapesValueError, match="weight must"):
+            fit_psf_image(clean, weight=bad)
+    with pytest.raises(ShapesValueError, match="image must be finite"):  # NaN where the weight counts it
+        fit_psf_image(hit, weight=np.ones(STAMP))
+
+
 def test_pixel_scale_of_a_galsim_image_and_array_inputs():
     """The same pixels at pixel scale 0.5 (a galsim.Image carries it): the covariances and
     offsets come back in its units; a NumPy or JAX array of the same pixels fits the same."""
