@@ -162,13 +162,19 @@ def run_config(name: str, n: int, step: float, seed: int, methods: tuple[str, ..
         t_hsm = _hsm_seconds(images)
         status = np.asarray(fit.status)
         conv = status == FitStatus.CONVERGED
-        lp_g, _ = _global_search(images[conv], sig, kw, _sub(fit, conv), _grid(step))
+        lp_g, e_g = _global_search(images[conv], sig, kw, _sub(fit, conv), _grid(step))
         lp_fit = np.asarray(fit.log_density)[conv]
-        non_global = int(np.sum(lp_g > lp_fit + 1e-6))
+        missed = lp_g > lp_fit + 1e-6
+        non_global = int(np.sum(missed))
         out[label] = {
             "seconds": t_fit, "rate": n / t_fit, "hsm_rate": n / t_hsm, "ratio_to_hsm": t_hsm / t_fit,
             "status_counts": {s.name: int(np.sum(status == s)) for s in FitStatus},
             "non_global_converged": non_global, "rival_searched": int(np.sum(np.isfinite(lp_g))),
+            # the stamps to study: index in the run (same seed and n), the fit's e and log density,
+            # the higher mode's e and log density found by the independent search
+            "non_global": [{"index": int(i), "e_fit": np.asarray(fit.params["e"])[i].tolist(), "lp_fit": float(a),
+                            "e_global": np.asarray(eg).tolist(), "lp_global": float(b)}
+                           for i, a, b, eg in zip(np.flatnonzero(conv)[missed], lp_fit[missed], lp_g[missed], e_g[missed])],
         }
         c = out[label]
         print(f"{name:16s} {label:9s}: non-global CONVERGED {non_global:4d} / {int(conv.sum())}   "
