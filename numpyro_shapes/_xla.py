@@ -206,8 +206,11 @@ def _canonical(tree: Any) -> Any:
             return x
         data, aux = x.tree_flatten()
         cls = type(x)
-        data = sorted(zip(cls.gather_pytree_data_fields(), data), key=lambda p: p[0])
-        aux = tuple(sorted(zip(cls.gather_pytree_aux_fields(), aux), key=lambda p: p[0]))
+        names, aux_names = cls.gather_pytree_data_fields(), cls.gather_pytree_aux_fields()
+        if not (len(set(names)) == len(names) == len(data) and len(set(aux_names)) == len(aux_names) == len(aux)):
+            return x  # a layout of its own (a user's subclass): left as it flattens itself
+        data = sorted(zip(names, data), key=lambda p: p[0])
+        aux = tuple(sorted(zip(aux_names, aux), key=lambda p: p[0]))
         return _CanonicalDist(cls, tuple(n for n, _ in data), tuple(_canonical(v) for _, v in data), aux)
 
     return jax.tree_util.tree_map(conv, tree, is_leaf=_is_distribution)
