@@ -131,9 +131,8 @@ def enable_compilation_cache(path: str | os.PathLike | None = None, *, programs:
 
     With ``programs=True`` (default) the package's fits are also kept there as traced programs
     (``jax.export`` artefacts in the ``programs`` subfolder, module docstring of
-    ``numpyro_shapes._xla``), so a later process does not trace the model either: its first
-    fit of the paper's model then takes about a second instead of about four
-    (``docs/performance.md``). The files are named by a digest of the package's source, the jax
+    ``numpyro_shapes._xla``), so a later process does not trace the model either
+    (first-call times in ``docs/api/fit.md``). The files are named by a digest of the package's source, the jax
     version and the fit's settings; a program is never reused across versions of either.
 
     Returns:
@@ -275,13 +274,13 @@ def _stored_program(fun: Callable, store_key: str, tree: Any, leaves: list) -> _
             _STORE["loaded"].add(digest)
         else:
             try:
-                program = _export_program(fun, tree, leaves, path)
-                if path is not None:
-                    _STORE["stored"].add(digest)
-            except _NotWritten as err:  # a read-only folder: this process keeps the program
-                program = err.program
+                exported, out_tree, lapack = _export_program(fun, tree, leaves)
             except Exception:  # noqa: BLE001 - not exportable (e.g. a host callback): plain jax.jit
                 program = None
+            else:
+                program = _StoredProgram(_compiled_call(exported), out_tree, lapack)
+                if path is not None and _write_record(path, exported, out_tree, lapack):
+                    _STORE["stored"].add(digest)
         if len(_STORED) >= _MAX_STORED:  # the oldest goes (with its compiled executable)
             _STORED.pop(next(iter(_STORED)))
         _STORED[digest] = program
@@ -329,10 +328,9 @@ class _RecordUnpickler(pickle.Unpickler):
         return found
 
 
-def _export_program(fun: Callable, tree: Any, leaves: list, path: Path | None) -> _StoredProgram:
-    """Trace ``fun`` (through :func:`serialise_lapack` where :func:`lapack_serialised`), export
-    it, write it to ``path`` unless ``None`` (atomically: a temporary file renamed; a folder
-    that cannot be written is left alone) and return it."""
+def _export_program(fun: Callable, tree: Any, leaves: list) -> tuple[Any, Any, bool]:
+    """Trace ``fun`` (through :func:`serialise_lapack` where :func:`lapack_serialised`) and
+    export it: ``(exported, output tree, whether it calls LAPACK)``."""
     from jax import export
 
     lapack: list = []
@@ -347,24 +345,23 @@ def _export_program(fun: Callable, tree: Any, leaves: list, path: Path | None) -
 
     flat.__name__ = flat.__qualname__ = getattr(fun, "__name__", "flat")  # compilation logs name the fit
     exported = export.export(jax.jit(flat))(*leaves)
-    if path is not None:
-        record = {"exported": bytes(exported.serialize()), "out_tree": out_tree[0], "lapack": bool(lapack)}
-        tmp = path.with_name(f"{path.name}.{os.getpid()}.{threading.get_ident()}.tmp")
-        try:
-            path.parent.mkdir(parents=True, exist_ok=True)
-            tmp.write_bytes(pickle.dumps(record))
-            os.replace(tmp, path)
-        except OSError:
-            raise _NotWritten(_StoredProgram(_compiled_call(exported), out_tree[0], bool(lapack))) from None
-    return _StoredProgram(_compiled_call(exported), out_tree[0], bool(lapack))
+    return exported, out_tree[0], bool(lapack)
 
 
-class _NotWritten(Exception):
-    """An exported program whose file could not be written (the program is still usable)."""
-
-    def __init__(self, program: _StoredProgram):
-        super().__init__("stored program not written")
-        self.program = program
+def _write_record(path: Path, exported: Any, out_tree: Any, lapack: bool) -> bool:
+    """Write a stored program's record to ``path`` atomically (a temporary file renamed);
+    ``False`` where it cannot be serialised or the folder cannot be written (the process keeps
+    the program all the same)."""
+    tmp = path.with_name(f"{path.name}.{os.getpid()}.{threading.get_ident()}.tmp")
+    try:
+        record = {"exported": bytes(exported.serialize()), "out_tree": out_tree, "lapack": lapack}
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp.write_bytes(pickle.dumps(record))
+        os.replace(tmp, path)
+    except Exception:  # noqa: BLE001 - a read-only folder, a full disk, a tree pickle refuses
+        tmp.unlink(missing_ok=True)
+        return False
+    return True
 
 
 def _run_stored(program: _StoredProgram, leaves: list) -> Any:
