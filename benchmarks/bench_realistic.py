@@ -200,15 +200,32 @@ def run(snr: float | None, clean: np.ndarray, noise: np.ndarray, norm: np.ndarra
     return rows
 
 
-def simulate(seed: int, n_groups: int, hlr: float, fwhm: float, beta: float, shape: tuple[int, int], n_psf: int):
+def psf_profile(kind: str, fwhm: float, beta: float) -> galsim.GSObject:
+    """The simulation's PSF: ``galsim.Moffat(beta, fwhm=fwhm)``, or (``"airy"``) a diffraction
+    pattern of the same FWHM, ``galsim.Airy(lam_over_diam=fwhm / 1.029)`` (its rings are what a
+    mixture of positive Gaussians cannot follow)."""
+    if kind == "moffat":
+        return galsim.Moffat(beta=beta, fwhm=fwhm)
+    if kind == "airy":
+        return galsim.Airy(lam_over_diam=fwhm / galsim.Airy(lam_over_diam=1.0).fwhm)
+    raise ValueError(f"psf must be 'moffat' or 'airy', got {kind!r}")
+
+
+def simulate(seed: int, n_groups: int, hlr: float, fwhm: float, beta: float, shape: tuple[int, int], n_psf: int,
+             kind: str = "moffat", oversample: int = 1):
     """The ``2 n_groups`` galaxies (rotated pairs), their clean stamps at every shear, a unit
-    noise field per galaxy, the star and its mixture, the lensed intrinsic shapes."""
-    moffat = galsim.Moffat(beta=beta, fwhm=fwhm)
-    star = moffat.drawImage(nx=32, ny=32, scale=1.0)
-    psf_fit = fit_psf_image(star, n_components=n_psf, maxiter=3000)
+    noise field per galaxy, the star and its mixture, the lensed intrinsic shapes.
+
+    The mixture is fitted to the star drawn at pixel scale ``1 / oversample`` on a stamp
+    ``32 oversample`` pixels wide (the same area; ``fit_psf_image`` reads the scale from the
+    ``galsim.Image``), and ``hsm`` gets the star at the galaxies' pixel scale."""
+    psf = psf_profile(kind, fwhm, beta)
+    star = psf.drawImage(nx=32, ny=32, scale=1.0)
+    fine = star if oversample == 1 else psf.drawImage(nx=32 * oversample, ny=32 * oversample, scale=1.0 / oversample)
+    psf_fit = fit_psf_image(fine, n_components=n_psf, maxiter=3000)
     gal = _galaxies(seed, n_groups, hlr)
-    norm = np.sqrt(np.sum(_draw(gal, np.zeros(2), moffat, shape) ** 2, axis=(1, 2)))
-    clean = np.stack([_draw(gal, g, moffat, shape) for g in SHEARS])
+    norm = np.sqrt(np.sum(_draw(gal, np.zeros(2), psf, shape) ** 2, axis=(1, 2)))
+    clean = np.stack([_draw(gal, g, psf, shape) for g in SHEARS])
     noise = np.random.default_rng(seed + 1).standard_normal(clean.shape[1:])
     lensed = np.stack([np.asarray(sims.apply_shear(gal["e_s"], g)) for g in SHEARS])
     return gal, clean, noise, norm, star, psf_fit, lensed
@@ -236,6 +253,10 @@ def main(argv=None) -> dict:
     p.add_argument("--hlr", type=float, default=1.2, help="median half-light radius (px)")
     p.add_argument("--fwhm", type=float, default=2.0, help="Moffat FWHM (px)")
     p.add_argument("--beta", type=float, default=3.5)
+    p.add_argument("--psf", default="moffat", choices=("moffat", "airy"),
+                   help="the PSF GalSim draws: Moffat(beta, fwhm) or an Airy pattern of that FWHM")
+    p.add_argument("--star-oversample", type=int, default=1,
+                   help="draw the star that the mixture is fitted to at pixel scale 1/k (hsm gets it at scale 1)")
     p.add_argument("--stamp", type=int, default=20)
     p.add_argument("--psf-components", type=int, default=5, help="Gaussians fitted to the star")
     p.add_argument("--no-noise-free", action="store_true")
@@ -244,12 +265,15 @@ def main(argv=None) -> dict:
     a = p.parse_args(argv)
     t0 = time.perf_counter()
     shape = (a.stamp, a.stamp)
-    gal, clean, noise, norm, star, psf_fit, lensed = simulate(a.seed, a.n_groups, a.hlr, a.fwhm, a.beta, shape, a.psf_components)
+    gal, clean, noise, norm, star, psf_fit, lensed = simulate(a.seed, a.n_groups, a.hlr, a.fwhm, a.beta, shape, a.psf_components, a.psf,
+                                                              a.star_oversample)
+    cov = np.einsum("j,jab->ab", np.asarray(psf_fit.psf.amplitudes), np.asarray(psf_fit.psf.covariances))
+    psf_e = [float((cov[0, 0] - cov[1, 1]) / np.trace(cov)), float(2 * cov[0, 1] / np.trace(cov))]
     r_sample = float(shear.responsivity(np.mean(np.sum(gal["e_s"] ** 2, axis=1))))
     print(f"{2 * a.n_groups} galaxies ({a.n_groups} rotated pairs), each with ±noise, x {len(SHEARS)} shears, "
           f"{a.stamp}x{a.stamp} px; "
-          f"Moffat beta={a.beta} FWHM={a.fwhm} px fitted by {a.psf_components} Gaussians to {psf_fit.residual:.1e} of the peak; "
-          f"R = {r_sample:.4f}")
+          f"{'Moffat beta=' + str(a.beta) if a.psf == 'moffat' else 'Airy'} FWHM={a.fwhm} px fitted by {a.psf_components} Gaussians to {psf_fit.residual:.1e} of the peak; "
+          f"mixture's second-moment e = ({psf_e[0]:+.1e}, {psf_e[1]:+.1e}); R = {r_sample:.4f}")
     timings: dict = {}
     results = {}
     levels = ([None] if not a.no_noise_free else []) + [float(s) for s in a.snr.split(",") if s]
@@ -266,7 +290,7 @@ def main(argv=None) -> dict:
     record = {
         "args": vars(a), "results": results, "throughput": rates, "ratio_to_regauss": ratio,
         "compile_and_first_s": {k: [t for _, t in v] for k, v in timings.items() if "compile" in k},
-        "psf_residual": float(psf_fit.residual), "responsivity": r_sample,
+        "psf_residual": float(psf_fit.residual), "psf_mixture_e": psf_e, "responsivity": r_sample,
         "machine": {"platform": platform.platform(), "cpus": os.cpu_count(), "jax": jax.__version__,
                     "galsim": galsim.__version__, "numpyro_shapes": getattr(ns, "__version__", "?")},
         "wall_s": time.perf_counter() - t0,

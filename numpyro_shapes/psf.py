@@ -207,16 +207,46 @@ class _Layout(NamedTuple):
     n: int  # components
     per_component: bool  # one centre per component (else one common centre)
     fixed_center: bool  # the centre is given, not fitted
+    max_width: float = math.inf  # the bound W on the Cholesky factor's entries (pixels)
+
+
+def _max_width(ny: int, nx: int) -> float:
+    r"""The widest a component may be: $W = \tfrac12\max(n_y, n_x)$ pixels (an rms width of half
+    the stamp's longer side).
+
+    The stamp constrains a component only through the light it puts on the stamp. A component
+    much wider than the stamp adds a near-constant level $b/(2\pi\sigma^2)$ to its pixels, and
+    the fit can trade $b \propto \sigma^2$ without end: a 3-Gaussian fit to an Airy star
+    (whose wings fall as $r^{-3}$, beyond a 33-pixel stamp) ran to $\sigma^2 \approx 10^{20}$
+    with $b \approx 10^{13}$, and the mixture normalised to unit sum was that invisible
+    component, not the PSF. With the entries of its Cholesky factor bounded by $W$
+    ($\sigma_x \le W$, $\sigma_y \le \sqrt2\,W$), a component keeps at least a third of its
+    light within $\pm W$ of its centre, so the light it extrapolates beyond the stamp stays
+    commensurate with what the stamp shows."""
+    return 0.5 * float(max(ny, nx))
+
+
+def _bounded(t, lo: float, hi: float):
+    r"""$lo + (hi - lo)\,\mathrm{sigmoid}(t)$: $\approx lo + hi\,e^t$ while far below ``hi``
+    (the log-width steps of the trust region), never above ``hi``."""
+    return lo + (hi - lo) * jax.nn.sigmoid(t)
 
 
 def _unpack(theta: jax.Array, lay: _Layout, center: jax.Array):
-    r"""$\theta = (\log b_j,\ \log\ell_{11,j},\ \ell_{21,j},\ \log\ell_{22,j},\ \mathbf{c})$ to
-    amplitudes, covariances $P_j = \ell_j\ell_j^\top$ and centres (pixel units)."""
-    n = lay.n
+    r"""$\theta = (\log b_j,\ t_{11,j},\ t_{21,j},\ t_{22,j},\ \mathbf{c})$ to amplitudes,
+    covariances $P_j = \ell_j\ell_j^\top$ and centres (pixel units), with
+    $\ell_{11} = w_0 + (W - w_0)\,\sigma(t_{11})$, $\ell_{22}$ alike, and
+    $\ell_{21} = W \tanh(t_{21}/W)$: positive-definite, no narrower than $w_0$ =
+    ``_MIN_WIDTH`` and no wider than $W$ (:func:`_max_width`); $\ell_{21} \approx t_{21}$ in
+    pixels while $|\ell_{21}| \ll W$, so the trust region's steps keep their size."""
+    n, hi = lay.n, lay.max_width
     b = jnp.exp(theta[:n])
-    a = _MIN_WIDTH + jnp.exp(theta[n:2 * n])
-    c = theta[2 * n:3 * n]
-    d = _MIN_WIDTH + jnp.exp(theta[3 * n:4 * n])
+    if math.isinf(hi):
+        a, c, d = _MIN_WIDTH + jnp.exp(theta[n:2 * n]), theta[2 * n:3 * n], _MIN_WIDTH + jnp.exp(theta[3 * n:4 * n])
+    else:
+        a = _bounded(theta[n:2 * n], _MIN_WIDTH, hi)
+        c = hi * jnp.tanh(theta[2 * n:3 * n] / hi)
+        d = _bounded(theta[3 * n:4 * n], _MIN_WIDTH, hi)
     covs = jnp.stack([jnp.stack([a * a, a * c], -1), jnp.stack([a * c, c * c + d * d], -1)], -2)
     if lay.fixed_center:
         centers = jnp.broadcast_to(center, (n, 2))
@@ -228,10 +258,20 @@ def _unpack(theta: jax.Array, lay: _Layout, center: jax.Array):
 
 
 def _pack(b, covs, centers, lay: _Layout) -> np.ndarray:
+    """The inverse of :func:`_unpack` (widths outside ``(w_0, W)`` moved just inside)."""
+    hi = lay.max_width
     a = np.sqrt(covs[:, 0, 0])
     c = covs[:, 0, 1] / a
     d = np.sqrt(covs[:, 1, 1] - c * c)
-    parts = [np.log(b), np.log(np.maximum(a - _MIN_WIDTH, 1e-6)), c, np.log(np.maximum(d - _MIN_WIDTH, 1e-6))]
+    if math.isinf(hi):
+        ta, tc, td = np.log(np.maximum(a - _MIN_WIDTH, 1e-6)), c, np.log(np.maximum(d - _MIN_WIDTH, 1e-6))
+    else:
+        def logit(v):
+            u = np.clip((v - _MIN_WIDTH) / (hi - _MIN_WIDTH), 1e-9, 1.0 - 1e-9)
+            return np.log(u) - np.log1p(-u)
+
+        ta, tc, td = logit(a), hi * np.arctanh(np.clip(c / hi, -1.0 + 1e-9, 1.0 - 1e-9)), logit(d)
+    parts = [np.log(b), ta, tc, td]
     if not lay.fixed_center:
         parts.append(centers.reshape(-1) if lay.per_component else centers[0])
     return np.concatenate(parts)
@@ -427,14 +467,16 @@ class _Run(NamedTuple):
 
 
 def _fit_from(d: np.ndarray, mu: np.ndarray, covs0: np.ndarray, lay: _Layout, maxiter: int, ftol: float,
-              weight: np.ndarray) -> _Run:
+              weight: np.ndarray, start: tuple | None = None) -> _Run:
     """Levenberg–Marquardt from one start, continued at a higher quadrature order while the
     solution is narrower than the order it was fitted with allows (``weight``: the relative
-    pixel weights, zero where a pixel does not count)."""
+    pixel weights, zero where a pixel does not count; ``start``: the amplitudes and centres to
+    start from, else amplitudes by linear least squares and every centre at ``mu``)."""
     ny, nx = d.shape
     n = lay.n
     used = weight > 0
-    theta = _pack(_start_amplitudes(d, mu, covs0, used), covs0, np.broadcast_to(mu, (n, 2)), lay)
+    b0, centers0 = (_start_amplitudes(d, mu, covs0, used), np.broadcast_to(mu, (n, 2))) if start is None else start
+    theta = _pack(b0, covs0, centers0, lay)
     order = _order_for(covs0)
     target, cen, w = jnp.asarray(d), jnp.asarray(mu), jnp.asarray(weight)
     iterations = 0
@@ -450,6 +492,72 @@ def _fit_from(d: np.ndarray, mu: np.ndarray, covs0: np.ndarray, lay: _Layout, ma
     diff = np.where(used, model - d, 0.0)
     cost = float(np.sum(weight * diff * diff) + np.sum(diff) ** 2)
     return _Run(b, covs, centers, model, cost if np.isfinite(cost) else math.inf, bool(conv), iterations)
+
+
+def _run_residual(run: _Run, d: np.ndarray, used: np.ndarray) -> float:
+    r"""$\max_i|m_i - d_i| / \max_i d_i$ of a run over the pixels that count (inf if not finite)."""
+    r = float(np.max(np.abs((run.model - d)[used])) / d.max()) if np.isfinite(run.cost) else math.inf
+    return r if np.isfinite(r) else math.inf
+
+
+def _default_starts(n: int) -> list[np.ndarray]:
+    return [np.ones(1)] if n == 1 else [np.geomspace(lo, hi, n) for lo, hi in _WIDTH_RANGES]
+
+
+def _added_component(d: np.ndarray, fewer: _Run, cov: np.ndarray, used: np.ndarray) -> tuple:
+    r"""The start of an $L$-Gaussian fit from the $(L-1)$-Gaussian one: its components, plus the
+    one that best fits what they leave, $r = d - m$: of candidates $f\,C$
+    ($f$ log-spaced over $[0.1, 30]$, $C$ the adaptive-moments covariance), the one with the
+    largest $\langle r, g\rangle^2/\langle g, g\rangle$ at a positive amplitude
+    $\langle r, g\rangle/\langle g, g\rangle$ ($g$ its pixel-centre image,
+    :func:`_start_amplitudes`'s approximation), centred at the flux-weighted centre.
+
+    Returns:
+        ``(amplitudes, covariances, centres)`` of the start."""
+    mu = np.sum(fewer.b[:, None] * fewer.centers, axis=0) / np.sum(fewer.b)
+    r = np.where(used, d - fewer.model, 0.0)
+    ny, nx = d.shape
+    y, x = np.mgrid[0:ny, 0:nx] + 0.5
+    dx, dy = x - mu[0], y - mu[1]
+    best = None
+    for f in np.geomspace(0.1, 30.0, 16):
+        c = f * cov + np.eye(2) / 12.0
+        inv = np.linalg.inv(c)
+        g = np.where(used, np.exp(-0.5 * (inv[0, 0] * dx * dx + 2 * inv[0, 1] * dx * dy + inv[1, 1] * dy * dy))
+                     / (2 * np.pi * np.sqrt(np.linalg.det(c))), 0.0)
+        rg, gg = float(np.sum(r * g)), float(np.sum(g * g))
+        if rg > 0 and gg > 0 and (best is None or rg * rg / gg > best[0]):
+            best = (rg * rg / gg, rg / gg, f)
+    amp, f = (1e-3 * float(np.max(fewer.b)), 1.0) if best is None else (max(best[1], 1e-3 * float(np.max(fewer.b))), best[2])
+    return (np.append(fewer.b, amp), np.concatenate([fewer.covs, (f * cov)[None]]),
+            np.concatenate([fewer.centers, mu[None]]))
+
+
+def _fit_components(d: np.ndarray, mu: np.ndarray, cov: np.ndarray, n: int, per_component: bool, fixed_center: bool,
+                    maxiter: int, ftol: float, weight: np.ndarray, starts: list, residual_limit: float) -> _Run:
+    """The best (lowest-cost) of the fits from ``starts``; where it did not converge or misses the
+    image by more than ``residual_limit``, also the fit started from the $(n-1)$-Gaussian fit
+    (found the same way) plus one component (:func:`_added_component`). Levenberg–Marquardt
+    accepts only steps that lower the cost, so that start makes the $n$-Gaussian fit no worse than
+    the $(n-1)$-Gaussian one: more components never fit worse (from the fixed starts alone, a
+    5-Gaussian fit to an Airy star stopped at 0.34 of the peak, the 3-Gaussian one at 0.026)."""
+    ny, nx = d.shape
+    used = weight > 0
+    lay = _Layout(n, per_component, fixed_center, _max_width(ny, nx))
+    best = None
+    for factors in starts:
+        run = _fit_from(d, mu, factors[:, None, None] * cov[None], lay, maxiter, ftol, weight)
+        if best is None or run.cost < best.cost or not np.isfinite(best.cost):
+            best = run
+    if n > 1 and (not best.converged or _run_residual(best, d, used) > residual_limit):
+        fewer = _fit_components(d, mu, cov, n - 1, per_component, fixed_center, maxiter, ftol, weight, _default_starts(n - 1),
+                                residual_limit)
+        if np.isfinite(fewer.cost):
+            b0, covs0, centers0 = _added_component(d, fewer, cov, used)
+            run = _fit_from(d, mu, covs0, lay, maxiter, ftol, weight, start=(b0, centers0))
+            if run.cost < best.cost or not np.isfinite(best.cost):
+                best = run._replace(iterations=run.iterations + fewer.iterations)
+    return best
 
 
 def fit_psf_image(
@@ -567,7 +675,7 @@ def fit_psf_image(
     check_positive("ftol", ftol)
     check_positive("residual_limit", residual_limit)
     if width_factors is None:
-        starts = [np.ones(1)] if n == 1 else [np.geomspace(lo, hi, n) for lo, hi in _WIDTH_RANGES]
+        starts = _default_starts(n)
     else:
         factors = np.asarray(width_factors, float)
         if factors.shape != (n,):
@@ -582,12 +690,8 @@ def fit_psf_image(
         if np.shape(center) != (2,):
             raise ShapesShapeError(f"center must be (x, y), shape (2,), got {np.shape(center)}")
         mu = np.asarray(center, float) / scale
-    lay = _Layout(n, bool(not common_center), center is not None)
-    best = None
-    for factors in starts:
-        run = _fit_from(d, mu, factors[:, None, None] * cov[None], lay, maxiter, ftol, w)
-        if best is None or run.cost < best.cost or not np.isfinite(best.cost):
-            best = run
+    best = _fit_components(d, mu, cov, n, bool(not common_center), center is not None, maxiter, ftol, w, starts,
+                           residual_limit)
     b, covs, centers, model, conv, iterations = best.b, best.covs, best.centers, best.model, best.converged, best.iterations
     finite = bool(np.isfinite(best.cost) and np.all(np.isfinite(covs)) and np.all(np.isfinite(b)))
     peak = float(d.max())

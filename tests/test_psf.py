@@ -282,6 +282,47 @@ def test_poor_fit_warns_and_reports_its_residual(moffat_fits):
     assert not short.converged and short.residual > moffat_fits[3.0].residual
 
 
+def _airy_fits(size: int, ns_components: tuple) -> tuple[dict, float]:
+    star = galsim.Airy(lam_over_diam=2.0 / 1.028).drawImage(nx=size, ny=size, scale=1.0)
+    fits = {}
+    for n in ns_components:
+        with pytest.warns(PSFFitWarning, match="misses the image by"):
+            fits[n] = fit_psf_image(star, n_components=n)
+        print(f"Airy on {size}x{size}, {n} Gaussians: residual {fits[n].residual:.4f}, "
+              f"rms {fits[n].rms_residual:.2e}, flux {fits[n].flux:.4f}, converged {fits[n].converged}")
+    return fits, float(star.array.sum())
+
+
+def test_airy_star_is_flagged_and_its_mixture_is_the_psf_the_stamp_shows():
+    """An Airy star (GalSim, FWHM 2.0 px, on a 25-pixel stamp: its wings, falling as r^-3, run
+    off the stamp): no mixture of positive Gaussians follows the rings, so each fit warns with
+    its residual above the limit. The mixture is still the PSF the stamp shows: normalised to
+    unit sum, it puts on the stamp what the star does, to its residual, and no component is
+    wider than the stamp (with 4 Gaussians, one used to run to trace 6e20 px^2, buying a level
+    on the stamp with an amplitude it never paid for: the fit's flux was 193)."""
+    fits, on_stamp = _airy_fits(25, (3, 4))
+    for n, fit in fits.items():
+        assert PSF_RESIDUAL_LIMIT < fit.residual < 0.1
+        amps, covs = np.asarray(fit.psf.amplitudes), np.asarray(fit.psf.covariances)
+        assert np.all(np.isfinite(covs)) and np.all(amps >= 0) and abs(amps.sum() - 1.0) < 1e-12
+        assert np.max(np.trace(covs, axis1=1, axis2=2)) <= 3 * (0.5 * 25) ** 2  # l11, l21, l22 <= W
+        model = np.asarray(ns.psf.psf_image(fit.psf, fit.flux, shape=(25, 25)))
+        assert abs(model.sum() - on_stamp) < 1e-3 * on_stamp  # the fit's flux term
+        assert abs(fit.flux - 1.0) < 0.05  # the light it puts beyond the stamp: the star's, to 5 %
+    # never worse in the fitted cost (pixels + flux term); in the pixels' rms alone, to 1e-3 of it
+    assert fits[4].rms_residual <= fits[3].rms_residual * (1 + 1e-3)
+
+
+@pytest.mark.slow
+def test_more_components_never_fit_an_airy_star_worse():
+    """Each fit also starts from the fit with one fewer component plus one (the nested start):
+    on a 33-pixel Airy star, 5 Gaussians from the fixed starts alone ended at 0.37 of the peak,
+    3 at 0.026. (Slow: 40 s, the fits for 5, 4, 3, 2 and 1 Gaussians.)"""
+    fits, _ = _airy_fits(33, (3, 5))
+    assert fits[5].residual < 0.1
+    assert fits[5].rms_residual <= fits[3].rms_residual * (1 + 1e-3)
+
+
 # --------------------------------------------------------------------------------------
 # (d) bad input
 # --------------------------------------------------------------------------------------
