@@ -94,7 +94,68 @@ def _cpu_options_everywhere() -> None:
         os.environ["XLA_FLAGS"] = " ".join([flags] + extra).strip()
 
 
+#: ``NUMPYRO_SHAPES_TEST_COMPILE_PROFILE=<folder>``: each process of the run writes there, per
+#: test, the seconds JAX spent tracing, lowering and compiling (``jax.monitoring``'s duration
+#: events) beside the test's wall time: where a run's time goes, to decide what to share.
+_PROFILE_ENV = "NUMPYRO_SHAPES_TEST_COMPILE_PROFILE"
+_PROFILE_EVENTS = {"/jax/core/compile/jaxpr_trace_duration": "trace",
+                   "/jax/core/compile/jaxpr_to_mlir_module_duration": "lower",
+                   "/jax/core/compile/backend_compile_duration": "compile"}
+_profile: dict = {"current": None, "rows": {}}
+
+
+def _on_duration(event: str, secs: float, **_) -> None:
+    name = _PROFILE_EVENTS.get(event)
+    if name and _profile["current"] is not None:
+        row = _profile["rows"].setdefault(_profile["current"], {"trace": 0.0, "lower": 0.0, "compile": 0.0, "wall": 0.0})
+        row[name] += secs
+
+
+@pytest.hookimpl(hookwrapper=True)
+def pytest_runtest_protocol(item, nextitem):
+    if not os.environ.get(_PROFILE_ENV):
+        yield
+        return
+    if _profile["current"] is None and not _profile["rows"]:
+        jax.monitoring.register_event_duration_secs_listener(_on_duration)
+        if os.environ.get(_PROFILE_ENV + "_NAMES"):  # also count compilations by program name
+            import logging
+
+            class _Names(logging.Handler):
+                def emit(self, record):
+                    msg = record.getMessage()
+                    if msg.startswith("Compiling ") and _profile["current"] is not None:
+                        name = msg.split(" ")[1]
+                        names = _profile["names"].setdefault(_profile["current"], {})
+                        names[name] = names.get(name, 0) + 1
+
+            _profile["names"] = {}
+            jax.config.update("jax_log_compiles", True)
+            logging.getLogger("jax").addHandler(_Names())
+    import time
+
+    _profile["current"] = item.nodeid
+    t0 = time.perf_counter()
+    yield
+    row = _profile["rows"].setdefault(item.nodeid, {"trace": 0.0, "lower": 0.0, "compile": 0.0, "wall": 0.0})
+    row["wall"] += time.perf_counter() - t0
+    _profile["current"] = None
+
+
+def _write_profile(config) -> None:
+    folder = os.environ.get(_PROFILE_ENV)
+    if folder and _profile["rows"]:
+        import json
+
+        worker = getattr(config, "workerinput", {}).get("workerid", "main")
+        Path(folder).mkdir(parents=True, exist_ok=True)
+        (Path(folder) / f"{worker}.json").write_text(json.dumps(_profile["rows"], indent=0))
+        if "names" in _profile:
+            (Path(folder) / f"{worker}.names.json").write_text(json.dumps(_profile["names"], indent=0))
+
+
 def pytest_unconfigure(config):
+    _write_profile(config)
     path = getattr(config, "_numpyro_shapes_cache", None)
     if path:
         shutil.rmtree(path, ignore_errors=True)

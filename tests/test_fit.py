@@ -96,8 +96,12 @@ def test_global_mode_matches_brute_force_grid(nu10_stamps, prior):
     def logp(img, e):
         return log_density(galaxy_model, (), dict(image=img, noise_sigma=sigma, flux=FLUX, prior=prior), {"e": e})[0]
 
-    grid_f = jax.jit(jax.vmap(jax.vmap(logp, in_axes=(None, 0)), in_axes=(0, None)))
-    grid_b = jax.jit(jax.vmap(jax.vmap(logp, in_axes=(None, 0)), in_axes=(0, 0)))
+    # The grid's time is running, not compiling: XLA's default optimisation level (3) for it,
+    # not the test run's 0; the per-stamp densities as one program, not op by op.
+    level3 = {"xla_backend_optimization_level": 3}
+    grid_f = jax.jit(jax.vmap(jax.vmap(logp, in_axes=(None, 0)), in_axes=(0, None)), compiler_options=level3)
+    grid_b = jax.jit(jax.vmap(jax.vmap(logp, in_axes=(None, 0)), in_axes=(0, 0)), compiler_options=level3)
+    logp_b = jax.jit(jax.vmap(logp))
     h = 0.05
     g = np.arange(-1 + h / 2, 1, h)
     pts = np.stack(np.meshgrid(g, g, indexing="ij"), -1).reshape(-1, 2)
@@ -119,13 +123,13 @@ def test_global_mode_matches_brute_force_grid(nu10_stamps, prior):
         cand = best[:, None, :] + off[None]
         v = np.asarray(grid_b(imgs, jnp.asarray(cand)))
         best = cand[np.arange(n * top), np.nanargmax(v, axis=1)]
-    lp_end = np.asarray(jax.vmap(logp)(imgs, jnp.asarray(best))).reshape(n, top)
+    lp_end = np.asarray(logp_b(imgs, jnp.asarray(best))).reshape(n, top)
     best = best.reshape(n, top, 2)[np.arange(n), np.nanargmax(lp_end, axis=1)]
     ok = np.asarray(res.converged)
     err = np.max(np.abs(np.asarray(res.params["e"]) - best), axis=1)[ok]
     assert np.max(err) < 1e-6, f"worst |e_fit - e_grid| = {np.max(err):.3g}"
     # Every fit (boundary ones included) is at least as probable as the grid's best point.
-    lp_grid = np.asarray(jax.vmap(logp)(images, jnp.asarray(best)))
+    lp_grid = np.asarray(logp_b(images, jnp.asarray(best)))
     assert np.all(np.asarray(res.log_density) >= lp_grid - 1e-9)
     edge = ~ok
     assert np.all(np.linalg.norm(np.asarray(res.params["e"])[edge], axis=1) > 0.99)
@@ -143,7 +147,7 @@ def test_one_component_fit_matches_grid(key):
     def logp(img, x):
         return log_density(galaxy_model, (), dict(image=img, noise_sigma=sigma, flux=FLUX, prior=prior, free="e1"), {"e1": x})[0]
 
-    vv = jax.jit(jax.vmap(jax.vmap(logp, in_axes=(None, 0)), in_axes=(0, 0)))
+    vv = jax.jit(jax.vmap(jax.vmap(logp, in_axes=(None, 0)), in_axes=(0, 0)), compiler_options={"xla_backend_optimization_level": 3})
     grid = np.linspace(-0.99, 0.99, 1999)
     best = grid[np.argmax(np.asarray(vv(st.image, jnp.tile(grid, (40, 1)))), axis=1)]
     h = grid[1] - grid[0]

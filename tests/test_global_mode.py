@@ -98,7 +98,8 @@ def test_issue_33_reproducer_returns_the_global_mode(reproducer):
     grid = np.stack(np.meshgrid(u, u), -1).reshape(-1, 2)
     grid = jnp.asarray(grid[np.hypot(grid[:, 0], grid[:, 1]) < 0.995])
     on_grid = jax.jit(jax.vmap(lambda e, image: log_density(galaxy_model, (), dict(image=image, noise_sigma=sigma, peak=1.0),
-                                                            {"e": e})[0], in_axes=(0, None)))
+                                                            {"e": e})[0], in_axes=(0, None)),
+                      compiler_options={"xla_backend_optimization_level": 3})  # its time is running, not compiling
     for i, image in enumerate(images):
         lp = on_grid(grid, image)
         best = int(jnp.argmax(lp))
