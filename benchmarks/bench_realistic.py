@@ -65,6 +65,7 @@ from numpyro.distributions import constraints  # noqa: E402
 import numpyro_shapes as ns  # noqa: E402
 from numpyro_shapes import shear, sims  # noqa: E402
 from numpyro_shapes.bias import correct  # noqa: E402
+from numpyro_shapes.pixel_psf import pixel_psf  # noqa: E402
 from numpyro_shapes.psf import fit_psf_image  # noqa: E402
 
 G = 0.02
@@ -228,7 +229,7 @@ def simulate(seed: int, n_groups: int, hlr: float, fwhm: float, beta: float, sha
     clean = np.stack([_draw(gal, g, psf, shape) for g in SHEARS])
     noise = np.random.default_rng(seed + 1).standard_normal(clean.shape[1:])
     lensed = np.stack([np.asarray(sims.apply_shear(gal["e_s"], g)) for g in SHEARS])
-    return gal, clean, noise, norm, star, psf_fit, lensed
+    return gal, clean, noise, norm, star, psf_fit, lensed, fine
 
 
 def _fmt(x, err):
@@ -259,13 +260,16 @@ def main(argv=None) -> dict:
                    help="draw the star that the mixture is fitted to at pixel scale 1/k (hsm gets it at scale 1)")
     p.add_argument("--stamp", type=int, default=20)
     p.add_argument("--psf-components", type=int, default=5, help="Gaussians fitted to the star")
+    p.add_argument("--psf-model", default="mixture", choices=("mixture", "pixel"),
+                   help="the fit's PSF: the Gaussian mixture fitted to the star, or the star's pixels "
+                        "(pixel_psf.PixelPSF at --star-oversample, convolved by FFT)")
     p.add_argument("--no-noise-free", action="store_true")
     p.add_argument("--seed", type=int, default=31)
     p.add_argument("--out", default=None, help="JSON record")
     a = p.parse_args(argv)
     t0 = time.perf_counter()
     shape = (a.stamp, a.stamp)
-    gal, clean, noise, norm, star, psf_fit, lensed = simulate(a.seed, a.n_groups, a.hlr, a.fwhm, a.beta, shape, a.psf_components, a.psf,
+    gal, clean, noise, norm, star, psf_fit, lensed, fine = simulate(a.seed, a.n_groups, a.hlr, a.fwhm, a.beta, shape, a.psf_components, a.psf,
                                                               a.star_oversample)
     cov = np.einsum("j,jab->ab", np.asarray(psf_fit.psf.amplitudes), np.asarray(psf_fit.psf.covariances))
     psf_e = [float((cov[0, 0] - cov[1, 1]) / np.trace(cov)), float(2 * cov[0, 1] / np.trace(cov))]
@@ -274,19 +278,22 @@ def main(argv=None) -> dict:
           f"{a.stamp}x{a.stamp} px; "
           f"{'Moffat beta=' + str(a.beta) if a.psf == 'moffat' else 'Airy'} FWHM={a.fwhm} px fitted by {a.psf_components} Gaussians to {psf_fit.residual:.1e} of the peak; "
           f"mixture's second-moment e = ({psf_e[0]:+.1e}, {psf_e[1]:+.1e}); R = {r_sample:.4f}")
+    model_psf = psf_fit.psf if a.psf_model == "mixture" else pixel_psf(fine, a.star_oversample)
+    if a.psf_model == "pixel":
+        print(f"the fit's PSF: the star's {fine.array.shape[1]}x{fine.array.shape[0]} pixels at scale 1/{a.star_oversample}, by FFT")
     timings: dict = {}
     results = {}
     levels = ([None] if not a.no_noise_free else []) + [float(s) for s in a.snr.split(",") if s]
     for snr in levels:
         label = "noise-free" if snr is None else f"S/N {snr:g}"
-        results[label] = run(snr, clean, noise, norm, psf_fit.psf, star, lensed, r_sample, a.order2, timings)
+        results[label] = run(snr, clean, noise, norm, model_psf, star, lensed, r_sample, a.order2, timings)
         print(f"\n### {label}\n\n{table(results[label])}", flush=True)
     rates = {k: sum(n for n, _ in v) / sum(t for _, t in v) for k, v in timings.items() if "compile" not in k}
     print("\nthroughput (stamps/s, after compilation):")
     for k, v in rates.items():
         print(f"  {k:>22}: {v:9.1f}")
     ratio = {name: rates[f"fit {name}"] / rates["hsm REGAUSS"] for name in ("MLE", "MAP") if f"fit {name}" in rates}
-    print("  6-free exp x Moffat fit / REGAUSS: " + ", ".join(f"{k} {v:.3f}" for k, v in ratio.items()))
+    print("  6-free exp x " + a.psf.capitalize() + f" ({a.psf_model}) fit / REGAUSS: " + ", ".join(f"{k} {v:.3f}" for k, v in ratio.items()))
     record = {
         "args": vars(a), "results": results, "throughput": rates, "ratio_to_regauss": ratio,
         "compile_and_first_s": {k: [t for _, t in v] for k, v in timings.items() if "compile" in k},

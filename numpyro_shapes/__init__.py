@@ -7,7 +7,7 @@ Importing the package changes no global JAX setting. Derivative-based results ne
 call ``jax.config.update("jax_enable_x64", True)`` first.
 """
 
-from . import bias, distributions, errors, expansion, fit, hierarchical, models, posterior, profiles, psf, render, shear, sims
+from . import bias, distributions, errors, expansion, fit, hierarchical, models, pixel_psf, posterior, profiles, psf, render, shear, sims
 from .bias import (
     MultivariateSecondOrder,
     SecondOrderTerms,
@@ -26,6 +26,7 @@ from .errors import ShapesError, ShapesPrecisionError, ShapesShapeError, ShapesV
 from ._xla import default_cache_dir, enable_compilation_cache
 from .fit import FitStatus, MapFit, fit_map
 from .models import galaxy_model
+from .pixel_psf import PixelPSF
 from .profiles import Mixture, PSFMixture, mixture_image, profile_mixture
 
 __version__ = "0.1.0"
@@ -52,6 +53,8 @@ __all__ = [
     "posterior",
     "profiles",
     "psf",
+    "pixel_psf",
+    "PixelPSF",
     "Mixture",
     "PSFMixture",
     "profile_mixture",

@@ -58,6 +58,7 @@ from .profiles import (
     mixture_quad_orders,
     profile_mixture,
 )
+from .pixel_psf import PixelPSF, check_pixel_psf, pixel_psf_image
 from .psf import _check_psf
 from .render import DEFAULT_QUAD_ORDER, flux_from_peak, gaussian_image, quad_order_for, quad_order_for_cov
 
@@ -79,7 +80,7 @@ def render_mean(
     quad_order: int | tuple[int, ...] = DEFAULT_QUAD_ORDER,
     render_dtype: str | None = None,
     mixture: Mixture | None = None,
-    psf: PSFMixture | None = None,
+    psf: PSFMixture | PixelPSF | None = None,
 ) -> jax.Array:
     """Model image for any batch of galaxies (broadcast over leading axes).
 
@@ -102,7 +103,9 @@ def render_mean(
             ``psf_sigma``): the galaxy is rendered by :func:`~numpyro_shapes.profiles.mixture_image`
             with it, the paper's Gaussian (``mixture=None``) as
             ``profile_mixture("gauss")`` at its half-light radius
-            (:func:`~numpyro_shapes.profiles.half_light_radius_of_paper_gaussian`).
+            (:func:`~numpyro_shapes.profiles.half_light_radius_of_paper_gaussian`); or a
+            :class:`~numpyro_shapes.pixel_psf.PixelPSF` (a star image), convolved by FFT
+            (:func:`~numpyro_shapes.pixel_psf.pixel_psf_image`; ``quad_order`` unused).
 
     Returns:
         ``(..., ny, nx)`` pixel-integrated model images.
@@ -127,6 +130,8 @@ def _render_mean(e, size, flux, centroid, psf_sigma, pixel_scale, mixture, psf, 
                 mix, hlr = profile_mixture("gauss"), half_light_radius_of_paper_gaussian(e_, s_)
             else:
                 mix, hlr = mixture, s_
+            if isinstance(psf, PixelPSF):
+                return pixel_psf_image(e_, hlr, f_, mix, psf, shape=(ny, nx), center=c0 + c_, pixel_scale=pixel_scale)
             return mixture_image(
                 e_, hlr, f_, mix, shape=(ny, nx), center=c0 + c_, psf=psf,
                 pixel_scale=pixel_scale, quad_order=quad_order, compute_dtype=render_dtype,
@@ -204,7 +209,7 @@ def galaxy_model(
     peak: float | None = None,
     centroid: jax.Array | Distribution | None = None,
     psf_sigma: float | None = None,
-    psf: PSFMixture | None = None,
+    psf: PSFMixture | PixelPSF | None = None,
     pixel_scale: float = 1.0,
     mask: jax.Array | None = None,
     quad_order: int | tuple[int, ...] | None = None,
@@ -253,6 +258,10 @@ def galaxy_model(
             rendered by :func:`~numpyro_shapes.profiles.mixture_image` (``"gauss"`` as the
             paper's Gaussian of scale length ``size``, at its half-light radius). Its offsets
             shift the galaxy (a fitted star's centroid: :func:`~numpyro_shapes.psf.centred_psf`).
+            Or a :class:`~numpyro_shapes.pixel_psf.PixelPSF` (:func:`~numpyro_shapes.pixel_psf.pixel_psf`
+            of a star image, at the galaxy's pixel or a fraction of it): the galaxy is convolved
+            with the star's pixels by FFT (:func:`~numpyro_shapes.pixel_psf.pixel_psf_image`),
+            for PSFs a mixture cannot follow (an Airy's rings); ``quad_order`` is then unused.
         pixel_scale: pixel size (in the units of ``size`` and ``centroid``).
         mask: boolean map broadcasting to the image (batch), ``True`` where a pixel is used
             (default all). Per-galaxy masks of a batch are best given to
@@ -280,7 +289,8 @@ def galaxy_model(
     Raises:
         ShapesValueError: bad ``free``, both/neither of ``flux``/``peak``, ``noise_sigma``
             not > 0, a NaN pixel, a fixed ``|e| >= 1``, ``size <= 0``, ``flux <= 0`` or ``peak <= 0``;
-            both ``psf`` and ``psf_sigma``, or a ``psf`` that is not a ``PSFMixture``.
+            both ``psf`` and ``psf_sigma``, or a ``psf`` that is not a ``PSFMixture`` or
+            ``PixelPSF``.
         ShapesShapeError: image not 2-D/3-D, or ``noise_sigma``/``mask`` not broadcasting to
             the stamp.
     """
@@ -294,9 +304,12 @@ def galaxy_model(
     if psf is not None:
         if psf_sigma is not None:
             raise ShapesValueError(
-                f"give psf (a PSFMixture) or psf_sigma (a Gaussian PSF width), not both; got psf_sigma={psf_sigma!r}"
+                f"give psf (a PSFMixture or PixelPSF) or psf_sigma (a Gaussian PSF width), not both; got psf_sigma={psf_sigma!r}"
             )
-        _check_psf("psf", psf)
+        if isinstance(psf, PixelPSF):
+            check_pixel_psf("psf", psf)
+        else:
+            _check_psf("psf", psf)
     shape = _stamp_shape(image, noise_sigma, shape)
     _validate(image, noise_sigma, shape, mask, e_fixed, size, flux, peak, psf_sigma, pixel_scale)
     mixture = _profile_mixture(profile, sersic_n)
@@ -442,7 +455,10 @@ def _psf_bounded_quad_orders(mixture, psf, pixel_scale) -> tuple[int, ...] | Non
 def _default_quad_order(size, psf_sigma, pixel_scale, mixture=None, psf=None) -> int | tuple[int, ...]:
     """Nodes enough for every |e| <= 0.95 at a fixed, concrete size (per component for a
     mixture, or per galaxy x PSF component with a ``PSFMixture``); with a ``PSFMixture`` and
-    a latent size, enough for every size (:func:`_psf_bounded_quad_orders`); else the default."""
+    a latent size, enough for every size (:func:`_psf_bounded_quad_orders`); else the default
+    (also for a ``PixelPSF``, whose FFT render has no quadrature)."""
+    if isinstance(psf, PixelPSF):
+        return DEFAULT_QUAD_ORDER
     if psf is not None and (isinstance(size, Distribution) or not is_concrete(size)):
         bounded = _psf_bounded_quad_orders(mixture, psf, pixel_scale)
         return DEFAULT_QUAD_ORDER if bounded is None else bounded
