@@ -74,6 +74,11 @@ def build_parser() -> argparse.ArgumentParser:
     fp.add_argument("--psf-sigma", type=float, default=None,
                     help="Gaussian PSF width in pixels (default: the input's PSF image, fitted, if it has one; else none)")
     fp.add_argument("--psf-components", type=int, default=None, help="Gaussians fitted to the input's PSF image (default 3)")
+    fp.add_argument("--psf-model", choices=("mixture", "pixel"), default="mixture",
+                    help="the input's PSF image as a fitted Gaussian mixture (default) or as its own pixels, "
+                         "convolved by FFT (for PSFs with rings)")
+    fp.add_argument("--psf-oversample", type=int, default=1,
+                    help="the stamps' pixel over the PSF image's, an integer (default 1; a star at half the pixel: 2)")
     fp.add_argument("--chunk-size", type=int, default=1024, help="objects per chunk: unit of work, resume and memory (default 1024)")
     fp.add_argument("--seed", type=int, default=0, help="seed of the fixed PRNG key (default 0)")
     where = fp.add_mutually_exclusive_group()
@@ -140,7 +145,8 @@ def main(argv: Sequence[str] | None = None) -> int:
                 args.input, args.output, meta=args.meta, estimators=args.estimators, free=args.free,
                 sigma_e=args.sigma_e, size=args.size, peak=args.peak, flux=args.flux, method=args.method,
                 chunk_size=args.chunk_size, seed=args.seed, profile=args.profile, sersic_n=args.sersic_n,
-                psf_sigma=args.psf_sigma, psf_components=args.psf_components, scheduler=args.scheduler, dask_workers=args.dask,
+                psf_sigma=args.psf_sigma, psf_components=args.psf_components, psf_model=args.psf_model,
+                psf_oversample=args.psf_oversample, scheduler=args.scheduler, dask_workers=args.dask,
                 resume=not args.no_resume, overwrite=args.overwrite, keep_parts=args.keep_parts,
                 parts_dir=args.parts_dir, compile_cache=cache, progress=False if args.no_progress else None,
             )
@@ -151,6 +157,8 @@ def main(argv: Sequence[str] | None = None) -> int:
               f"({summary.chunks_computed} computed, {summary.chunks_reused} reused) in {summary.wall_s:.1f} s")
         if summary.psf_residual is not None:
             print(f"  PSF: the input's PSF image fitted to {summary.psf_residual:.1e} of its peak")
+        elif args.psf_model == "pixel":
+            print("  PSF: the input's PSF image, its own pixels (FFT)")
         for est, counts in summary.status_counts.items():
             print(f"  {est}: " + ", ".join(f"{k} {v}" for k, v in counts.items() if v))
         return 0

@@ -317,6 +317,49 @@ def test_local_cluster_gives_the_in_process_table_bit_for_bit(tmp_path, files, r
     assert out.read_bytes() == reference[0].output.read_bytes()
 
 
+def test_psf_image_as_its_own_pixels(tmp_path, capsys):
+    """``psf_model="pixel"``: the input's PSF image (a star at half the stamps' pixel) is the
+    model's PSF itself (``pixel_psf.PixelPSF``, by FFT), recorded in the manifest as its image
+    and ``oversample``. Noise-free stamps rendered through that star come back to the truth (the
+    CLI's ``--psf-model pixel --psf-oversample 2`` gives the same table). Bad options are named."""
+    import pyarrow.parquet as pq
+
+    from numpyro_shapes.pixel_psf import pixel_psf, pixel_psf_image
+    from numpyro_shapes.profiles import profile_mixture
+    from numpyro_shapes.psf import moffat_psf, psf_image
+
+    star = np.asarray(psf_image(moffat_psf(3.5, 2.0, n_components=3), shape=(42, 42), pixel_scale=0.5))
+    model_psf = pixel_psf(star, 2)
+    e = np.array([[0.2, 0.1], [-0.3, 0.05], [0.0, -0.25]])
+    clean = np.stack([np.asarray(pixel_psf_image(jnp.asarray(ei), 1.5, 2.0, profile_mixture("exp"), model_psf, shape=(16, 16)))
+                      for ei in e])
+    sigma = np.sqrt(np.sum(clean**2, axis=(1, 2))) / 40.0
+    np.savez(tmp_path / "stamps.npz", images=clean, noise_sigma=sigma, psf=star)
+    kw = dict(estimators="mle", profile="exp", size=1.5, flux=2.0, chunk_size=4, progress=False)
+    summary = cat.run_catalogue(tmp_path / "stamps.npz", tmp_path / "t.parquet", psf_model="pixel", psf_oversample=2,
+                                keep_parts=True, **kw)
+    assert summary.psf_residual is None
+    manifest = json.loads((tmp_path / "t.parquet.parts" / "manifest.json").read_text())
+    assert manifest["config"]["psf"]["oversample"] == 2 and np.shape(manifest["config"]["psf"]["image"]) == (42, 42)
+    t = cat.read_table(tmp_path / "t.parquet")
+    assert np.all(t.column("mle_status_name").to_numpy(zero_copy_only=False) == "CONVERGED")
+    e_fit = np.stack([t.column("mle_e1").to_numpy(), t.column("mle_e2").to_numpy()], axis=1)
+    np.testing.assert_allclose(e_fit, e, rtol=0, atol=1e-6)
+    args = ["fit", str(tmp_path / "stamps.npz"), str(tmp_path / "c.parquet"), "--estimators", "mle", "--profile", "exp",
+            "--size", "1.5", "--flux", "2", "--chunk-size", "4", "--psf-model", "pixel", "--psf-oversample", "2", "--no-progress"]
+    assert cli.main(args) == 0
+    assert "its own pixels" in capsys.readouterr().out
+    np.testing.assert_array_equal(pq.read_table(tmp_path / "c.parquet").column("mle_e1").to_numpy(), t.column("mle_e1").to_numpy())
+
+    np.savez(tmp_path / "no_psf.npz", images=clean, noise_sigma=sigma)
+    for path, bad, msg in (("stamps.npz", dict(psf_model="moffat"), "psf_model must be one of"),
+                           ("stamps.npz", dict(psf_model="pixel", psf_oversample=0), "psf_oversample"),
+                           ("stamps.npz", dict(psf_model="pixel", psf_components=3), "psf_components applies to"),
+                           ("no_psf.npz", dict(psf_model="pixel"), "has none")):
+        with pytest.raises(ShapesValueError, match=msg):
+            cat.run_catalogue(tmp_path / path, tmp_path / "x.parquet", **{**kw, **bad})
+
+
 # --------------------------------------------------------------------------------------
 # the example
 # --------------------------------------------------------------------------------------

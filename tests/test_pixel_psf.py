@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 
 import numpyro_shapes as ns
+from numpyro_shapes import shear
 from numpyro_shapes.errors import ShapesShapeError, ShapesValueError
 from numpyro_shapes.pixel_psf import PixelPSF, fft_grid_size, pixel_psf, pixel_psf_image
 from numpyro_shapes.profiles import gaussian_psf, mixture_image, profile_mixture
@@ -138,6 +139,38 @@ def test_example_fits_airy_galaxies_through_the_star_pixels():
     assert bool(np.all(np.asarray(fit.converged)))
     np.testing.assert_allclose(np.asarray(fit.params["e"]), truth, atol=1e-7)
     np.testing.assert_allclose(np.asarray(fit.params["flux"]), 1.0, rtol=1e-7)
+    # the bias engine differentiates the FFT render: noise-free, the first-order correction is
+    # finite and of the noise bias's order, 1/nu^2 (nu ~ 150 here)
+    cor = ns.correct(fit, order=1)
+    assert bool(np.all(np.asarray(cor.valid)))
+    shift = np.max(np.abs(np.asarray(shear.corrected_ellipticity(cor)) - truth), axis=1)
+    assert np.all(shift < 10.0 / np.asarray(fit.s2n) ** 2), (shift, fit.s2n)
+
+
+@pytest.mark.slow
+def test_second_order_correction_and_nuts_through_a_pixel_psf():
+    """S/N 20 exponentials through an Airy star: ``correct(order=2)`` and NUTS
+    (``posterior.sample``) run on the FFT model, and the posterior mean lies within 4 Laplace
+    standard deviations of the MAP."""
+    galsim = pytest.importorskip("galsim")
+    from numpyro_shapes import posterior
+
+    airy = galsim.Airy(lam_over_diam=2.0 / galsim.Airy(lam_over_diam=1.0).fwhm)
+    psf = pixel_psf(airy.drawImage(nx=32, ny=32, scale=1.0))
+    truth = np.array([[0.2, 0.1], [-0.1, 0.3]])
+    clean = np.stack([np.asarray(pixel_psf_image(jnp.asarray(t), 1.5, 1.0, EXP, psf, shape=(20, 20))) for t in truth])
+    sigma = float(np.sqrt(np.sum(clean[0] ** 2))) / 20.0
+    images = clean + sigma * np.random.default_rng(1).standard_normal(clean.shape)
+    kw = dict(psf=psf, profile="exp", size=1.5, flux=1.0)
+    fit = ns.fit_map(ns.galaxy_model, images, noise_sigma=sigma, **kw)
+    assert bool(np.all(np.asarray(fit.converged)))
+    cor = ns.correct(fit, order=2)
+    assert bool(np.all(np.asarray(cor.valid))) and np.all(np.isfinite(np.asarray(shear.corrected_ellipticity(cor))))
+    idata = posterior.sample(ns.galaxy_model, images, noise_sigma=sigma, fit=fit, num_warmup=200, num_samples=200,
+                             num_chains=2, **kw)
+    mean = np.asarray(posterior.posterior_mean(idata))
+    sd = np.sqrt(np.stack([np.diagonal(c) for c in np.asarray(fit.e_cov())]))
+    assert np.all(np.abs(mean - np.asarray(fit.params["e"])) < 4 * sd), (mean, fit.params["e"], sd)
 
 
 def test_a_galsim_image_is_accepted_and_normalised():

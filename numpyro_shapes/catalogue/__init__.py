@@ -47,7 +47,7 @@ Dask runners); each imports only those before it. Every name is importable from
 
 from . import chunk, config, run, sources, tables  # noqa: F401 (the modules, by name)
 # in dependency order, which is also the order of the API page (members_order: source)
-from .config import ESTIMATORS, FREE_PARAMETERS, PROFILES, CatalogueConfig, make_config, psf_json, psf_mixture
+from .config import ESTIMATORS, FREE_PARAMETERS, PROFILES, CatalogueConfig, config_psf, make_config, psf_json, psf_mixture
 from .sources import StampChunk, StampSource, read_stamps
 from .chunk import fit_chunk
 from .tables import column_descriptions, read_table
@@ -73,6 +73,7 @@ __all__ = [
     "make_config",
     "psf_json",
     "psf_mixture",
+    "config_psf",
     "StampSource",
     "StampChunk",
     "read_stamps",

@@ -21,7 +21,7 @@ import numpy as np
 from .._xla import jit
 from ..errors import require_x64
 from ..fit import FitStatus
-from .config import _STATUS_WIDTH, _STEM_ORDER, _STEMS, CatalogueConfig, _config_json, _flat_names, psf_mixture
+from .config import _STATUS_WIDTH, _STEM_ORDER, _STEMS, CatalogueConfig, _config_json, _flat_names, config_psf, psf_mixture
 from .sources import StampSource
 
 #: Fixed ``galaxy_model`` arguments by (configuration, estimator), built once per process.
@@ -60,6 +60,7 @@ def _profile_kwargs(config: CatalogueConfig) -> dict:
     Gaussian without a PSF, so that configuration's compiled programs are unchanged)."""
     import jax.numpy as jnp
 
+    from ..pixel_psf import PixelPSF
     from ..profiles import PSFMixture
 
     kw: dict = {}
@@ -69,7 +70,10 @@ def _profile_kwargs(config: CatalogueConfig) -> dict:
         kw["sersic_n"] = float(config.sersic_n)
     if config.psf_sigma is not None:
         kw["psf_sigma"] = float(config.psf_sigma)
-    if config.psf is not None:
+    if config.psf is not None and "image" in config.psf:  # a star image, convolved by FFT
+        star = config_psf(config.psf)
+        kw["psf"] = PixelPSF(jnp.asarray(star.image), star.oversample)
+    elif config.psf is not None:
         mix = psf_mixture(config.psf)
         kw["psf"] = PSFMixture(jnp.asarray(mix.amplitudes), jnp.asarray(mix.covariances),
                                None if mix.offsets is None else jnp.asarray(mix.offsets))

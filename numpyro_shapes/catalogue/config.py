@@ -47,9 +47,11 @@ class CatalogueConfig(NamedTuple):
             is then its half-light radius (``"gauss"``: the paper's scale length $r$).
         sersic_n: the Sérsic index of ``profile="sersic"`` (else ``None``).
         psf_sigma: a Gaussian PSF's width (pixels), or ``None``.
-        psf: a Gaussian-mixture PSF for every stamp of the input, as plain lists
-            ``{"amplitudes": [L], "covariances": [L][2][2], "offsets": [L][2] or None}``
-            (:func:`psf_json` of a :class:`~numpyro_shapes.profiles.PSFMixture`), or ``None``.
+        psf: the PSF of every stamp of the input, as plain lists (:func:`psf_json`): a
+            Gaussian mixture ``{"amplitudes": [L], "covariances": [L][2][2], "offsets": [L][2]
+            or None}`` (a :class:`~numpyro_shapes.profiles.PSFMixture`), or a star image
+            ``{"image": [py][px], "oversample": q}`` (a :class:`~numpyro_shapes.pixel_psf.PixelPSF`,
+            convolved by FFT), or ``None``.
         psf_residual: when ``psf`` was fitted to the input's PSF image, the fit's max
             $|\text{model} - \text{star}|$ / peak (:class:`~numpyro_shapes.psf.PSFFit`).
     """
@@ -109,14 +111,15 @@ def make_config(
 ) -> CatalogueConfig:
     """A validated :class:`CatalogueConfig` (``peak`` defaults to 1 when ``flux`` is not given).
 
-    ``psf`` is a :class:`~numpyro_shapes.profiles.PSFMixture` or its :func:`psf_json` lists.
+    ``psf`` is a :class:`~numpyro_shapes.profiles.PSFMixture`, a
+    :class:`~numpyro_shapes.pixel_psf.PixelPSF`, or their :func:`psf_json` lists.
 
     Raises:
         ShapesValueError: an unknown estimator, free parameter or profile, ``free`` without
             ``"e"``, both ``peak`` and ``flux``, both ``psf`` and ``psf_sigma``, ``sersic_n``
             without ``profile="sersic"`` (or outside its range), a non-positive
             width/size/chunk size, or an unknown method.
-        ShapesShapeError: a ``psf`` mixture of inconsistent shapes.
+        ShapesShapeError: a ``psf`` mixture of inconsistent shapes, or a star image not 2-D.
     """
     est = _as_names("estimators", estimators)
     bad = [e for e in est if e not in ESTIMATORS]
@@ -146,9 +149,9 @@ def make_config(
     elif sersic_n is not None:
         raise ShapesValueError(f"sersic_n applies to profile='sersic' only, got profile={profile!r}, sersic_n={sersic_n!r}")
     if psf is not None and psf_sigma is not None:
-        raise ShapesValueError(f"give at most one of psf (a Gaussian mixture) and psf_sigma (a Gaussian), got both (psf_sigma={psf_sigma!r})")
+        raise ShapesValueError(f"give at most one of psf (a Gaussian mixture or a star image) and psf_sigma (a Gaussian), got both (psf_sigma={psf_sigma!r})")
     psf_sigma = None if psf_sigma is None else _positive_float("psf_sigma", psf_sigma)
-    psf = None if psf is None else psf_json(psf_mixture(psf))
+    psf = None if psf is None else psf_json(psf)
     if psf_residual is not None:
         psf_residual = float(psf_residual)
     return CatalogueConfig(
@@ -158,11 +161,20 @@ def make_config(
     )
 
 
-def psf_json(psf: Any) -> dict:
-    """A :class:`~numpyro_shapes.profiles.PSFMixture` as JSON lists (the configuration's ``psf``)."""
-    from ..psf import _check_psf
+def _is_pixel(psf: Any) -> bool:
+    from ..pixel_psf import PixelPSF
 
-    psf = _check_psf("psf", psf)
+    return isinstance(psf, PixelPSF) or (isinstance(psf, dict) and "image" in psf)
+
+
+def psf_json(psf: Any) -> dict:
+    """A PSF as JSON lists (the configuration's ``psf``): a
+    :class:`~numpyro_shapes.profiles.PSFMixture` as its amplitudes, covariances and offsets, a
+    :class:`~numpyro_shapes.pixel_psf.PixelPSF` as its (unit-sum) image and ``oversample``."""
+    if _is_pixel(psf):
+        star = config_psf(psf)
+        return {"image": np.asarray(star.image, float).tolist(), "oversample": int(star.oversample)}
+    psf = psf_mixture(psf)
     return {"amplitudes": np.asarray(psf.amplitudes, float).tolist(),
             "covariances": np.asarray(psf.covariances, float).tolist(),
             "offsets": None if psf.offsets is None else np.asarray(psf.offsets, float).tolist()}
@@ -189,6 +201,29 @@ def psf_mixture(psf: Any):
         offs = psf.get("offsets")
         psf = PSFMixture(amps, covs, None if offs is None else np.asarray(offs, float))
     return _check_psf("psf", psf)
+
+
+def config_psf(psf: Any):
+    """The model's PSF of a configuration's ``psf`` lists: a
+    :class:`~numpyro_shapes.pixel_psf.PixelPSF` for ``{"image", "oversample"}`` (or a
+    ``PixelPSF``, checked), else the :class:`~numpyro_shapes.profiles.PSFMixture`
+    (:func:`psf_mixture`).
+
+    Raises:
+        ShapesValueError / ShapesShapeError: as :func:`~numpyro_shapes.pixel_psf.pixel_psf` or
+            :func:`psf_mixture`.
+    """
+    from ..pixel_psf import PixelPSF, check_pixel_psf, pixel_psf
+
+    if isinstance(psf, PixelPSF):
+        return check_pixel_psf("psf", psf)
+    if isinstance(psf, dict) and "image" in psf:
+        try:
+            image = np.asarray(psf["image"], float)
+        except (TypeError, ValueError):
+            raise ShapesValueError("psf 'image' must be a numeric (py, px) array") from None
+        return pixel_psf(image, psf.get("oversample", 1))
+    return psf_mixture(psf)
 
 
 def _config_json(config: CatalogueConfig) -> dict:

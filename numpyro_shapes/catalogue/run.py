@@ -282,13 +282,23 @@ def _looks_like_parts(d: Path) -> bool:
     return all(f.name == "manifest.json" or f.name == "log.jsonl" or f.name.startswith(("part-", ".tmp-")) for f in d.iterdir())
 
 
-def _fit_file_psf(source, n_components: int | None):
-    """The Gaussian mixture of the input's PSF image and its residual (errors name the file)."""
+#: How the input's PSF image becomes the model's PSF (``run_catalogue(psf_model=...)``).
+PSF_MODELS = ("mixture", "pixel")
+
+
+def _fit_file_psf(source, n_components: int | None, psf_model: str = "mixture", oversample: int = 1):
+    """The model's PSF from the input's PSF image (a star sampled at ``1 / oversample`` of the
+    stamps' pixel) and the mixture fit's residual (``None`` for the star's own pixels); errors
+    name the file."""
     from ..errors import ShapesShapeError
+    from ..pixel_psf import pixel_psf
     from ..psf import DEFAULT_PSF_COMPONENTS, fit_psf_image
 
     try:
-        fit = fit_psf_image(source.read_psf(), n_components=DEFAULT_PSF_COMPONENTS if n_components is None else n_components)
+        if psf_model == "pixel":
+            return pixel_psf(source.read_psf(), oversample), None
+        fit = fit_psf_image(source.read_psf(), n_components=DEFAULT_PSF_COMPONENTS if n_components is None else n_components,
+                            pixel_scale=1.0 / oversample)
     except (ShapesValueError, ShapesShapeError) as err:
         raise type(err)(f"the PSF image of {source.path!r}: {err}") from None
     return fit.psf, float(fit.residual)
@@ -313,6 +323,8 @@ def run_catalogue(
     psf_sigma: float | None = None,
     psf: Any = None,
     psf_components: int | None = None,
+    psf_model: str = "mixture",
+    psf_oversample: int = 1,
     scheduler: Any = None,
     dask_workers: int | None = None,
     resume: bool = True,
@@ -341,13 +353,19 @@ def run_catalogue(
             (``size`` is then the half-light radius; ``docs/realistic.md``).
         sersic_n: the index of ``profile="sersic"``.
         psf_sigma: a Gaussian PSF's width in pixels.
-        psf: a :class:`~numpyro_shapes.profiles.PSFMixture` for every stamp. Without ``psf``
+        psf: a :class:`~numpyro_shapes.profiles.PSFMixture` or a
+            :class:`~numpyro_shapes.pixel_psf.PixelPSF` for every stamp. Without ``psf``
             and ``psf_sigma``, a PSF image in the input (npz/zarr array ``psf``, FITS
-            extension ``PSF``: one star for the file) is fitted by
-            :func:`~numpyro_shapes.psf.fit_psf_image` and used; its residual is in the
-            manifest and the summary, and a poor fit warns (``PSFFitWarning``).
-        psf_components: Gaussians of that fit (default
+            extension ``PSF``: one star for the file) is the PSF, as ``psf_model`` says.
+        psf_components: Gaussians of the mixture fitted to the input's PSF image (default
             :data:`~numpyro_shapes.psf.DEFAULT_PSF_COMPONENTS`).
+        psf_model: what the input's PSF image becomes: ``"mixture"`` (default), fitted by
+            :func:`~numpyro_shapes.psf.fit_psf_image` (its residual is in the manifest and the
+            summary, and a poor fit warns, ``PSFFitWarning``); or ``"pixel"``, the star's own
+            pixels convolved by FFT (:func:`~numpyro_shapes.pixel_psf.pixel_psf`: for PSFs with
+            rings, which no mixture follows, ``docs/api/psf.md``).
+        psf_oversample: the stamps' pixel over the PSF image's (an integer >= 1: a star drawn
+            at half the pixel is 2).
         scheduler: a ``dask.distributed`` scheduler address or ``Client``: run the chunks there.
         dask_workers: start a local Dask cluster of this many single-threaded worker processes.
         resume: reuse the part files of an interrupted run with the same manifest.
@@ -376,10 +394,18 @@ def run_catalogue(
     make_config(**kw)  # the options checked before any file is read
     output = Path(output)
     _output_format(output)
+    if psf_model not in PSF_MODELS:
+        raise ShapesValueError(f"psf_model must be one of {PSF_MODELS}, got {psf_model!r}")
+    check_integer("psf_oversample", psf_oversample, minimum=1)
+    if psf_model == "pixel" and psf_components is not None:
+        raise ShapesValueError(f"psf_components applies to psf_model='mixture' only, got psf_components={psf_components!r}")
     source = read_stamps(input, meta=meta)
     psf_residual = None
     if psf is None and psf_sigma is None and source.psf_shape is not None:
-        kw["psf"], psf_residual = _fit_file_psf(source, psf_components)
+        kw["psf"], psf_residual = _fit_file_psf(source, psf_components, psf_model, int(psf_oversample))
+    elif psf_model == "pixel" and psf is None:
+        raise ShapesValueError(f"psf_model='pixel' uses the input's PSF image, and {str(input)!r} has none"
+                               + (" (psf_sigma is given)" if psf_sigma is not None else ""))
     config = make_config(**kw, psf_residual=psf_residual)
     distributed = scheduler is not None or dask_workers is not None
     if scheduler is not None and dask_workers is not None:
