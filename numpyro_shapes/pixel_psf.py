@@ -51,7 +51,7 @@ from .errors import ShapesShapeError, ShapesValueError, check_ellipticity, check
 from .profiles import Mixture, shape_matrix
 from .render import _check_shape
 
-__all__ = ["PixelPSF", "pixel_psf", "pixel_psf_image", "fft_grid_size"]
+__all__ = ["PixelPSF", "pixel_psf", "pixel_psf_image", "check_pixel_psf", "fft_grid_size"]
 
 
 @jax.tree_util.register_pytree_node_class

@@ -188,6 +188,8 @@ SMOKE = (
     "tests/test_inputs.py::test_a_stamp_without_information_about_e_is_flagged",
     "tests/test_psf.py::test_fit_recovers_a_sum_of_elliptical_gaussians",
     "tests/test_psf.py::test_galaxy_model_with_a_psf_mixture_is_mixture_image",
+    "tests/test_pixel_psf.py::test_oversampled_gaussian_star_is_the_exact_pixel_integral",
+    "tests/test_pixel_psf.py::test_derivatives_match_finite_differences",
 )
 
 

@@ -64,6 +64,16 @@ def test_pixel_scale_other_than_one():
     assert float(jnp.max(jnp.abs(got - _exact())) / jnp.max(_exact())) < 1e-12
 
 
+def test_the_star_stamp_centre_is_the_psf_origin():
+    """A star drawn off its stamp's centre by (0.3, -0.2) shifts every galaxy by as much
+    (the origin is the stamp centre, as for ``galsim.InterpolatedImage``)."""
+    shift = jnp.array([0.3, -0.2])
+    star = psf_image(gaussian_psf(1.5), shape=(64, 64), pixel_scale=0.5, center=jnp.array([16.0, 16.0]) + shift)
+    got = pixel_psf_image(E, SIZE, FLUX, EXP, pixel_psf(star, 2), shape=(20, 20), center=CENTER)
+    want = mixture_image(E, SIZE, FLUX, EXP, shape=(20, 20), center=CENTER + shift, psf=gaussian_psf(1.5))
+    assert float(jnp.max(jnp.abs(got - want)) / jnp.max(want)) < 1e-12
+
+
 def test_derivatives_match_finite_differences():
     psf = pixel_psf(_gaussian_star(2), 2)
 
