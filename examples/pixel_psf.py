@@ -35,8 +35,9 @@ def main(n: int = 4, snr: float | None = None, hlr: float = 1.5, fwhm: float = 2
     twice: through ``pixel_psf(star)`` and through an ``n_components``-Gaussian mixture fitted
     to the star. ``fit_options`` go to :func:`~numpyro_shapes.fit_map`.
 
-    Returns a dict with the true ellipticities and both fits (:class:`~numpyro_shapes.MapFit`)
-    under ``"pixel"`` and ``"mixture"``.
+    Returns a dict with the true ellipticities, both fits (:class:`~numpyro_shapes.MapFit`)
+    under ``"pixel"`` and ``"mixture"``, the star (``galsim.Image``) and its mixture fit
+    (:class:`~numpyro_shapes.psf.PSFFit`) under ``"star"`` and ``"psf_fit"``.
     """
     airy = galsim.Airy(lam_over_diam=fwhm / galsim.Airy(lam_over_diam=1.0).fwhm)
     star = airy.drawImage(nx=star_shape[1], ny=star_shape[0], scale=1.0)  # a star: PSF x pixel
@@ -64,7 +65,7 @@ def main(n: int = 4, snr: float | None = None, hlr: float = 1.5, fwhm: float = 2
                                 flux=dist.ImproperUniform(constraints.real, (), ()), **fit_options)
         err = np.asarray(fits[name].params["e"]) - e_true
         print(f"{name:>8} PSF: max |e - e_true| = {np.max(np.abs(err)):.1e}, status {fits[name].status_counts()}")
-    return {"truth": e_true, **fits}
+    return {"truth": e_true, **fits, "star": star, "psf_fit": mixture}
 
 
 if __name__ == "__main__":

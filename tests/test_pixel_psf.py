@@ -15,7 +15,7 @@ from numpyro_shapes import shear
 from numpyro_shapes.errors import ShapesShapeError, ShapesValueError
 from numpyro_shapes.pixel_psf import PixelPSF, fft_grid_size, pixel_psf, pixel_psf_image
 from numpyro_shapes.profiles import gaussian_psf, mixture_image, profile_mixture
-from numpyro_shapes.psf import PSFFitWarning, fit_psf_image, psf_image
+from numpyro_shapes.psf import PSF_RESIDUAL_LIMIT, psf_image
 
 pytestmark = pytest.mark.xdist_group("pixel_psf")
 
@@ -89,12 +89,27 @@ def test_derivatives_match_finite_differences():
         assert float(jnp.max(jnp.abs(jac[..., i] - fd)) / jnp.max(jnp.abs(fd))) < 1e-7, i
 
 
-def test_airy_through_the_star_pixels_beats_any_mixture():
+@pytest.fixture(scope="module")
+def airy_example():
+    """``examples/pixel_psf.py`` at a tiny size (2 noise-free galaxies), run once for the tests
+    that use its fits, its Airy star and the 3-Gaussian mixture fitted to it."""
+    pytest.importorskip("galsim")
+    import importlib.util
+    import pathlib
+
+    path = pathlib.Path(__file__).resolve().parents[1] / "examples" / "pixel_psf.py"
+    spec = importlib.util.spec_from_file_location("pixel_psf_example", path)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod.main(n=2)
+
+
+def test_airy_through_the_star_pixels_beats_any_mixture(airy_example):
     """GalSim's Gaussian galaxy ⊗ Airy(FWHM 2 px), drawn with the pixel: the FFT render with
     the star drawn at half the pixel matches it to ~5e-7 of the peak (the galaxy is exact; the
     Airy flux beyond the star's 32 px stamp, ~2 %, is taken out by a fitted flux), while the
-    3-Gaussian mixture fitted to the star (at the galaxy's pixel: faster to fit, and no worse
-    than at half of it, ``docs/api/psf.md``) misses the rings by ~1e-2."""
+    3-Gaussian mixture fitted to the star (the example's, at the galaxy's pixel: no worse than
+    at half of it, ``docs/api/psf.md``) misses the rings by ~1e-2."""
     galsim = pytest.importorskip("galsim")
     airy = galsim.Airy(lam_over_diam=2.0 / 1.029)
     e = (0.3, 0.1)
@@ -109,30 +124,22 @@ def test_airy_through_the_star_pixels_beats_any_mixture():
         return np.max(np.abs(amp * model - truth)) / truth.max()
 
     fft = err(pixel_psf_image(jnp.array(e), 1.5, 1.0, gauss, pixel_psf(star, 2), shape=(24, 24)))
-    with pytest.warns(PSFFitWarning):  # a residual above PSF_RESIDUAL_LIMIT: the rings
-        mix = fit_psf_image(airy.drawImage(nx=32, ny=32, scale=1.0), n_components=3).psf
+    assert airy_example["psf_fit"].residual > PSF_RESIDUAL_LIMIT  # the rings: it warned
+    mix = airy_example["psf_fit"].psf
     gmm = err(mixture_image(jnp.array(e), 1.5, 1.0, gauss, shape=(24, 24), psf=mix))
     assert fft < 5e-6, fft
     assert gmm > 100 * fft, (gmm, fft)
 
 
-def test_example_fits_airy_galaxies_through_the_star_pixels():
+def test_example_fits_airy_galaxies_through_the_star_pixels(airy_example):
     """``examples/pixel_psf.py`` at a tiny size: GalSim exponentials ⊗ Airy, noise-free, fitted
     (e and flux free) through the star's pixels come back to the exponential mixture's own
     accuracy (~1e-4), through the 3-Gaussian mixture 1e-2 off (the rings). Then the same model
     (the same compiled fit) on stamps it rendered itself returns the truth to 1e-7."""
-    pytest.importorskip("galsim")
-    import importlib.util
-    import pathlib
-
     import numpyro.distributions as dist
     from numpyro.distributions import constraints
 
-    path = pathlib.Path(__file__).resolve().parents[1] / "examples" / "pixel_psf.py"
-    spec = importlib.util.spec_from_file_location("pixel_psf_example", path)
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    out = mod.main(n=2)
+    out = airy_example
     truth = out["truth"]
     errs = {}
     for name in ("pixel", "mixture"):
@@ -140,9 +147,7 @@ def test_example_fits_airy_galaxies_through_the_star_pixels():
         errs[name] = float(np.max(np.abs(np.asarray(out[name].params["e"]) - truth)))
     assert errs["pixel"] < 2e-4 and errs["mixture"] > 10 * errs["pixel"], errs
 
-    galsim = pytest.importorskip("galsim")
-    airy = galsim.Airy(lam_over_diam=2.0 / galsim.Airy(lam_over_diam=1.0).fwhm)
-    psf = pixel_psf(airy.drawImage(nx=32, ny=32, scale=1.0))
+    psf = pixel_psf(out["star"])
     own = np.stack([np.asarray(pixel_psf_image(jnp.asarray(t), 1.5, 1.0, EXP, psf, shape=(20, 20))) for t in truth])
     fit = ns.fit_map(ns.galaxy_model, own, noise_sigma=1e-3, psf=psf, profile="exp", size=1.5,
                      flux=dist.ImproperUniform(constraints.real, (), ()))
