@@ -26,7 +26,8 @@ stamp pixels, $p$ star pixels). The transform is circular: what reaches the stam
 galaxy's periodic images is its surface brightness beyond the stamp's half-width plus the
 star's half-width from its centre ($n/2 + p/2q$ pixels), where a mixture's Gaussian tails have
 died away (for the exponential of half-light radius 2.4 px on a 20 px stamp with a 32 px star,
-the render changes by 1e-14 of the peak on a grid four times as wide). A star image is the PSF
+the render changes by 1e-14 of the peak on a grid four times as wide; a galaxy of half-light
+radius half the stamp's width wraps by 2e-3 of the peak, ``docs/api/psf.md``). A star image is the PSF
 already convolved with its own pixel box (of side $d$); the sinc ratio replaces that box by the
 galaxy's (side $s_p$), and for $q = 1$ is 1. The formula is exact when the star is
 band-limited at its sampling (the Nyquist frequency $\pi/d$): an Airy PSF of FWHM 2 galaxy
