@@ -244,3 +244,22 @@ def test_bad_galaxies_and_models_are_named():
         ns.fit_map(ns.galaxy_model, np.zeros((20, 20)), noise_sigma=1.0, psf=psf, psf_sigma=1.0, flux=1.0)
     with pytest.raises(ShapesValueError, match="oversample"):
         ns.fit_map(ns.galaxy_model, np.zeros((20, 20)), noise_sigma=1.0, psf=PixelPSF(psf.image, 0), flux=1.0)
+
+
+def test_a_new_star_of_the_same_shape_compiles_nothing(caplog):
+    """The star is a traced argument of the compiled fit and bias terms (as a prior's parameters
+    are): a survey's next file, with its own star of the same stamp shape, reuses the programs."""
+    import logging
+
+    e = np.array([[0.2, 0.1], [-0.1, 0.3]])
+    for i, width in enumerate((0.8, 1.1)):
+        psf = pixel_psf(psf_image(gaussian_psf(width), shape=(24, 24)))
+        imgs = np.stack([np.asarray(pixel_psf_image(jnp.asarray(t), 1.5, 1.0, EXP, psf, shape=(16, 16))) for t in e])
+        caplog.clear()
+        with jax.log_compiles(), caplog.at_level(logging.WARNING, logger="jax"):
+            fit = ns.fit_map(ns.galaxy_model, imgs, noise_sigma=1e-3, psf=psf, profile="exp", size=1.5, flux=1.0)
+            cor = ns.correct(fit)
+        compiled = [r.getMessage()[:120] for r in caplog.records if "Compiling" in r.getMessage()]
+        np.testing.assert_allclose(np.asarray(fit.params["e"]), e, atol=1e-10)  # each star's own model
+        assert bool(np.all(np.asarray(cor.valid)))
+    assert not compiled, compiled[:3]

@@ -20,6 +20,7 @@ from functools import partial
 from typing import Any, Callable
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 import numpyro
 
@@ -125,13 +126,17 @@ def _stable_key(key: Any) -> str | None:
 
 
 def _split_distributions(kwargs: dict) -> tuple[dict, dict]:
-    """Model arguments that are Distributions with array parameters (passed to the compiled fit
-    as traced pytrees, so priors that differ only in their parameters, e.g. ``σ_e = 0.3`` and
-    ``0.2``, share one compilation) vs the rest (static: part of the compilation key, since a
-    model may need their concrete values, as ``galaxy_model`` does with a fixed ``size``)."""
+    """Model arguments that are Distributions with array parameters, or image PSFs
+    (:class:`~numpyro_shapes.pixel_psf.PixelPSF`), passed to the compiled fit as traced
+    pytrees (so priors that differ only in their parameters, e.g. ``σ_e = 0.3`` and ``0.2``,
+    and stars of one stamp shape, e.g. one per survey file, share one compilation), vs the
+    rest (static: part of the compilation key, since a model may need their concrete values,
+    as ``galaxy_model`` does with a fixed ``size``)."""
+    from ..pixel_psf import PixelPSF
+
     traced, static = {}, {}
     for k, v in kwargs.items():
-        leaves = jax.tree_util.tree_leaves(v) if isinstance(v, numpyro.distributions.Distribution) else None
+        leaves = jax.tree_util.tree_leaves(v) if isinstance(v, (numpyro.distributions.Distribution, PixelPSF)) else None
         if leaves is not None and all(isinstance(a, (jax.Array, np.ndarray)) and not isinstance(a, jax.core.Tracer) for a in leaves):
             traced[k] = v
         else:
@@ -188,8 +193,13 @@ def _fast_refusal(model, kwargs, image, noise_sigma, key) -> str | None:
 
     The check traces and differentiates the model once, in one small compiled probe
     (:func:`~numpyro_shapes.fit.fast._fast_path_refusal`); its answer is cached per model,
-    arguments and stamp shape, so repeated calls (chunks, S/N points) pay it once."""
-    ck = (_Ref(model), _freeze(kwargs), tuple(np.shape(image)), tuple(np.shape(noise_sigma)))
+    arguments and stamp shape, so repeated calls (chunks, S/N points) pay it once. The arguments
+    a fit traces (:func:`_split_distributions`) enter the key by their shapes only: the answer
+    is about the model's structure, not a prior's parameters or a star's pixels."""
+    traced, static = _split_distributions(kwargs)
+    leaves, tree = jax.tree_util.tree_flatten(traced)
+    ck = (_Ref(model), _freeze(static), str(tree), tuple((np.shape(a), str(jnp.result_type(a))) for a in leaves),
+          tuple(np.shape(image)), tuple(np.shape(noise_sigma)))
     if ck not in _FIXED_SCALE:
         if len(_FIXED_SCALE) >= _MAX_RUNNERS:
             _FIXED_SCALE.pop(next(iter(_FIXED_SCALE)))
