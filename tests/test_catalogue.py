@@ -351,6 +351,13 @@ def test_psf_image_as_its_own_pixels(tmp_path, capsys):
     assert "its own pixels" in capsys.readouterr().out
     np.testing.assert_array_equal(pq.read_table(tmp_path / "c.parquet").column("mle_e1").to_numpy(), t.column("mle_e1").to_numpy())
 
+    # psf_oversample with the mixture: the star is fitted at its own pixel scale, 1/q
+    mix, residual = cat.run._fit_file_psf(cat.read_stamps(tmp_path / "stamps.npz"), 3, "mixture", 2)
+    true = moffat_psf(3.5, 2.0, n_components=3)
+    assert residual < 1e-6
+    np.testing.assert_allclose(np.einsum("j,jab->ab", np.asarray(mix.amplitudes), np.asarray(mix.covariances)),
+                               np.einsum("j,jab->ab", np.asarray(true.amplitudes), np.asarray(true.covariances)), rtol=1e-5, atol=1e-8)
+
     np.savez(tmp_path / "no_psf.npz", images=clean, noise_sigma=sigma)
     for path, bad, msg in (("stamps.npz", dict(psf_model="moffat"), "psf_model must be one of"),
                            ("stamps.npz", dict(psf_model="pixel", psf_oversample=0), "psf_oversample"),
