@@ -108,6 +108,26 @@ def test_issue_33_reproducer_returns_the_global_mode(reproducer):
         assert float(fit.log_density[i]) > float(without.log_density[i]) + 0.1, i
 
 
+def test_the_rotated_mode_gets_a_fit_of_its_own(monkeypatch):
+    """Stamp 70966 of ``bench_global.py``'s 10^5 (fixed e, MLE, S/N 10, seed 202): the global
+    mode is the fitted one's 90° rotation, log density 0.092 higher, and the grid's rival start
+    (a gap 0.134 against the rotation's 0.136) leads back to the fitted mode. The second fit
+    from -e finds it; with that fit switched off (``SCREEN_ROTATED_NEAR`` = -inf) the fast path
+    stops at the secondary mode and calls it CONVERGED (the case the 10^5 run counted)."""
+    import numpyro_shapes.fit.api as api
+
+    _, key_n = jax.random.split(jax.random.PRNGKey(202))
+    st = sims.noisy_stamps(key_n, jnp.tile(jnp.array([0.3, 0.0]), (100_000, 1)), snr=10)
+    image, sigma = np.asarray(st.image)[70966], float(st.noise_sigma)
+    fit = fit_map(galaxy_model, image, noise_sigma=sigma, peak=1.0)
+    assert fit.status_names() == ["CONVERGED"]
+    np.testing.assert_allclose(np.asarray(fit.params["e"][0]), [-0.71377, 0.14168], atol=1e-4)
+    monkeypatch.setattr(api, "SCREEN_ROTATED_NEAR", -np.inf)
+    old = fit_map(galaxy_model, image, noise_sigma=sigma, peak=1.0)
+    assert old.status_names() == ["CONVERGED"] and float(old.params["e"][0, 0]) > 0.6
+    assert float(fit.log_density[0]) > float(old.log_density[0]) + 0.09
+
+
 A = jnp.asarray(np.outer(np.hanning(8), np.hanning(8)))
 B = jnp.asarray(np.outer(np.hanning(8), np.linspace(-1, 1, 8)))
 

@@ -52,7 +52,7 @@ from .moments import Moments, adaptive_moments, image_moments, moments_elliptici
 from .problem import GaussianObservation, gaussian_observation
 from .results import ELLIPTICITY_SITES, FitSpec, FitStatus, MapFit
 from .robust import START_GROUP
-from .screen import SCREEN_ANGLES, SCREEN_NEAR, SCREEN_RADII, SCREEN_RADIUS, SCREEN_STAGGER, ScreenGrid, ScreenResult, rival_basin, screen_grid
+from .screen import SCREEN_ANGLES, SCREEN_NEAR, SCREEN_RADII, SCREEN_RADIUS, SCREEN_ROTATED_NEAR, SCREEN_STAGGER, ScreenGrid, ScreenResult, rival_basin, screen_grid
 
 # the intermediate results, settings and private helpers, importable from the package as from
 # the module it replaces (the caches are the very objects the modules use)

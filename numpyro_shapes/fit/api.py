@@ -16,6 +16,7 @@ from ..inputs import as_stamps
 from .contract import canonical_model
 from .chunks import _FALLBACK_CHUNK, _REFIT_CHUNK, _run_chunks, _set_rows, auto_batch_size, chunk_size
 from .fast import FastFit, FastSettings
+from .screen import SCREEN_ROTATED_NEAR
 from .problem import _spec_of
 from .results import ELLIPTICITY_SITES, FitStatus, MapFit, _site_index
 from .status import LOW_INFORMATION_SIGMA, e_information_sigma
@@ -468,9 +469,26 @@ def _fit_from(starts: np.ndarray, rows: np.ndarray, fast: FastSettings, images: 
 
 def _resolve_rivals(out: FastFit, spec, fast: FastSettings, screen_gap: float, images: np.ndarray, sig, per_gal: bool,
                     model: Callable, model_kwargs: dict, batch_size: int) -> tuple[FastFit, np.ndarray]:
-    """The second fits of the global-mode screen, and the pick between the two modes.
+    """The screen's second fits: from the grid's rival (:func:`_resolve_rival`), then from the
+    mode's 90° rotation $-\hat e$ where its objective is within
+    :data:`~numpyro_shapes.fit.screen.SCREEN_ROTATED_NEAR` of the mode's (and ``screen_gap``).
 
-    Every converged row whose screen gap is below ``screen_gap`` is fitted again from its rival
+    Returns:
+        ``(out, unresolved)``: as :func:`_resolve_rival`, the rows of both passes."""
+    out, first = _resolve_rival(out, spec, fast, screen_gap, images, sig, per_gal, model, model_kwargs, batch_size)
+    if out.rotated_gap is None:
+        return out, first
+    out, second = _resolve_rival(out, spec, fast, min(screen_gap, SCREEN_ROTATED_NEAR), images, sig, per_gal, model,
+                                 model_kwargs, batch_size, which="rotated")
+    return out, np.union1d(first, second)
+
+
+def _resolve_rival(out: FastFit, spec, fast: FastSettings, screen_gap: float, images: np.ndarray, sig, per_gal: bool,
+                   model: Callable, model_kwargs: dict, batch_size: int, which: str = "rival") -> tuple[FastFit, np.ndarray]:
+    """One round of the screen's second fits, and the pick between the two modes.
+
+    Every converged row whose gap (``which``: ``"rival"``, the grid's rival basin, or
+    ``"rotated"``, the mode's 90° rotation) is below ``screen_gap`` is fitted again from that
     start (the full fast pass with twice its iterations, judged); a second fit that ends
     unconverged goes on once more from its end point. The second mode replaces the first where it converged
     with a higher log density; where both converged at distinct modes of equal density (to
@@ -483,10 +501,11 @@ def _resolve_rivals(out: FastFit, spec, fast: FastSettings, screen_gap: float, i
         (the robust fallback refits them).
     """
     status = np.asarray(out.fit.status)
-    cand = np.flatnonzero((status == FitStatus.CONVERGED) & (np.asarray(out.rival_gap) < screen_gap))
+    gaps, starts = getattr(out, which + "_gap"), getattr(out, which + "_start")
+    cand = np.flatnonzero((status == FitStatus.CONVERGED) & (np.asarray(gaps) < screen_gap))
     if not cand.size:
         return out, cand
-    got = _fit_from(np.asarray(out.rival_start)[cand], cand, fast, images, sig, per_gal, model, model_kwargs, batch_size)
+    got = _fit_from(np.asarray(starts)[cand], cand, fast, images, sig, per_gal, model, model_kwargs, batch_size)
     lp1 = np.asarray(out.fit.log_density)[cand]
     tie_tol = 1e-9 * np.maximum(1.0, np.abs(lp1))
     # a second fit not yet converged goes on once from its end point

@@ -74,6 +74,8 @@ class FastFit(NamedTuple):
     at_mode: Any = None
     rival_gap: jax.Array | None = None  # f at the best rival grid point minus f at the mode (inf: none)
     rival_start: jax.Array | None = None  # (k,) that point with the mode's other parameters, in the model's parameters (flat)
+    rotated_gap: jax.Array | None = None  # f at the mode's 90° rotation, -e, minus f at the mode
+    rotated_start: jax.Array | None = None  # (k,) the mode with e -> -e (flat)
 
 
 class _LMState(NamedTuple):
@@ -340,8 +342,12 @@ def _fit_one_fast(image, noise_sigma, x_start, plan: FastPlan, *, model, kwargs,
     t_grid = jnp.tile(theta_flat, (points.shape[0], 1)).at[:, offset : offset + dim].set(points)
     f_grid = jax.vmap(f_screen)(t_grid)
     e_hat = theta_flat[offset : offset + dim]
-    rival = rival_basin(f_grid, f_screen(theta_flat), e_hat, grid)
-    return FastFit(fit, extra, rival.gap, theta_flat.at[offset : offset + dim].set(rival.point))
+    f_mode = f_screen(theta_flat)
+    rival = rival_basin(f_grid, f_mode, e_hat, grid)
+    rotated = theta_flat.at[offset : offset + dim].set(-e_hat)  # the 90° rotation, the likeliest confusion
+    f_rot = f_screen(rotated)
+    gap_rot = jnp.where(jnp.isfinite(f_rot), f_rot - f_mode, jnp.inf)
+    return FastFit(fit, extra, rival.gap, theta_flat.at[offset : offset + dim].set(rival.point), gap_rot, rotated)
 
 
 def _fast_path_refusal(model, kwargs, image, noise_sigma, key) -> str | None:

@@ -49,6 +49,11 @@ SCREEN_NEAR = 0.5
 #: A grid local minimum closer than this to the mode is the mode's own basin.
 SCREEN_RADIUS = 0.3
 
+#: The mode's 90° rotation, $-\hat e$ (the orientation a small, noisy galaxy is most often
+#: confused with), gets a second fit of its own where its objective is within this of the
+#: mode's, beside the grid's rival (``fit.api._resolve_rivals``).
+SCREEN_ROTATED_NEAR = 0.5
+
 
 class ScreenGrid(NamedTuple):
     """A grid of ellipticities and its neighbour table (host arrays; static)."""
