@@ -13,7 +13,10 @@ that is a strict local minimum of $f$ over its grid neighbours and lies farther 
 within :data:`SCREEN_NEAR` of the mode's $f$ may sit beside a basin narrower than the grid's
 spacing. That point and its gap $\Delta = f_\text{grid} - f(\hat e)$ are returned; a gap below
 the fit's ``screen_gap`` sends the galaxy to a second fast fit started there, and the better of
-the two modes wins (:func:`~numpyro_shapes.fit.fit_map`).
+the two modes wins (:func:`~numpyro_shapes.fit.fit_map`). Beside the grid, the mode's 90°
+rotation $-\hat e$ gets a second fit of its own where $f(-\hat e) - f(\hat e)$ is below
+:data:`SCREEN_ROTATED_NEAR`: the orientation a small galaxy is most often confused with, which a
+grid rival can edge out by a hundredth of a unit and miss.
 
 Why a local minimum on the grid, not any low grid value: at S/N 10 the likelihood is broad, and
 a fifth of the galaxies have grid points a third of the unit disk away from the mode within one
