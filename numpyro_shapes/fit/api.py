@@ -469,7 +469,7 @@ def _fit_from(starts: np.ndarray, rows: np.ndarray, fast: FastSettings, images: 
 
 def _resolve_rivals(out: FastFit, spec, fast: FastSettings, screen_gap: float, images: np.ndarray, sig, per_gal: bool,
                     model: Callable, model_kwargs: dict, batch_size: int) -> tuple[FastFit, np.ndarray]:
-    """The screen's second fits: from the grid's rival (:func:`_resolve_rival`), then from the
+    r"""The screen's second fits: from the grid's rival (:func:`_resolve_rival`), then from the
     mode's 90° rotation $-\hat e$ where its objective is within
     :data:`~numpyro_shapes.fit.screen.SCREEN_ROTATED_NEAR` of the mode's (and ``screen_gap``).
 
