@@ -60,7 +60,6 @@ def _profile_kwargs(config: CatalogueConfig) -> dict:
     Gaussian without a PSF, so that configuration's compiled programs are unchanged)."""
     import jax.numpy as jnp
 
-    from ..pixel_psf import PixelPSF
     from ..profiles import PSFMixture
 
     kw: dict = {}
@@ -71,8 +70,7 @@ def _profile_kwargs(config: CatalogueConfig) -> dict:
     if config.psf_sigma is not None:
         kw["psf_sigma"] = float(config.psf_sigma)
     if config.psf is not None and "image" in config.psf:  # a star image, convolved by FFT
-        star = config_psf(config.psf)
-        kw["psf"] = PixelPSF(jnp.asarray(star.image), star.oversample)
+        kw["psf"] = config_psf(config.psf)  # a PixelPSF, its image already a JAX array
     elif config.psf is not None:
         mix = psf_mixture(config.psf)
         kw["psf"] = PSFMixture(jnp.asarray(mix.amplitudes), jnp.asarray(mix.covariances),
