@@ -24,7 +24,7 @@ from .bias import (
 from .distributions import EllipticityPrior, EllipticityPrior1D, UniformDisk, unit_disk
 from .errors import ShapesError, ShapesPrecisionError, ShapesShapeError, ShapesValueError
 from ._xla import default_cache_dir, enable_compilation_cache
-from .fit import FitStatus, MapFit, fit_map
+from .fit import FitStatus, MapFit, PerGalaxy, fit_map, per_galaxy
 from .models import galaxy_model
 from .pixel_psf import PixelPSF
 from .profiles import Mixture, PSFMixture, mixture_image, profile_mixture
@@ -68,6 +68,8 @@ __all__ = [
     "unit_disk",
     "galaxy_model",
     "fit_map",
+    "per_galaxy",
+    "PerGalaxy",
     "FitStatus",
     "MapFit",
     "ShapesError",

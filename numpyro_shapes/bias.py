@@ -77,6 +77,7 @@ from .expansion import SPAN_ORDER, expected_mode_series, n_distinct_multi_indice
 from .errors import ShapesValueError, check_integer, check_positive, require_x64
 from .fit import MapFit, _fit_with, _freeze, _Ref, _split_distributions, _stable_key, gaussian_observation, map_chunks
 from .fit.api import _model_kwargs
+from .fit.per_galaxy import check_per_galaxy, per_galaxy_leaves, row_kwargs, split_per_galaxy, take_kwargs
 from .models import FREE_CHOICES
 from .render import gaussian_continuum
 
@@ -843,22 +844,30 @@ _MAX_TERM_RUNNERS = 32
 def _terms_runner(spec, order: int):
     """A jitted, vmapped bias-term evaluator for ``spec``'s model, cached like the fit runners
     (on the model and the values of its arguments), so repeated ``correct`` calls on catalogues
-    of the same model reuse one compilation."""
-    traced, static = _split_distributions(spec.model_kwargs)
-    key = (_Ref(spec.model), _freeze(static), tuple(sorted(traced)), spec.names, spec.shapes, int(order))
+    of the same model reuse one compilation. Per-galaxy arguments
+    (:func:`~numpyro_shapes.fit.per_galaxy.per_galaxy`) are row arguments after ``sigma``:
+    ``run(flat, sigma, *per_rows)``, each row's terms with its own values."""
+    shared, _ = split_per_galaxy(spec.model_kwargs)
+    _, per_tree = per_galaxy_leaves(spec.model_kwargs)
+    traced, static = _split_distributions(shared)
+    key = (_Ref(spec.model), _freeze(static), tuple(sorted(traced)), spec.names, spec.shapes, int(order), str(per_tree), spec.stamp)
     if key not in _TERM_RUNNERS:
         template = {n: jnp.zeros(s) for n, s in zip(spec.names, spec.shapes)}
         _, unravel = ravel_pytree(template)
 
-        def terms(flat, sigma, dists):
-            return _terms_of_order(order, spec.model, unravel(flat), noise_sigma=sigma, **static, **dists)
+        def terms(flat, sigma, dists, *per_rows):
+            per = jax.tree_util.tree_unflatten(per_tree, per_rows) if per_rows else {}
+            return _terms_of_order(order, spec.model, unravel(flat), noise_sigma=_noise_map(sigma, spec.stamp), **static, **dists, **per)
 
-        fn = jit(jax.vmap(terms, in_axes=(0, 0, None)), store_key=_stable_key(("bias_terms",) + key))
+        def batched(flat, sigma, dists, *per_rows):
+            return jax.vmap(terms, in_axes=(0, 0, None) + (0,) * len(per_rows))(flat, sigma, dists, *per_rows)
+
+        fn = jit(batched, store_key=_stable_key(("bias_terms",) + key))
         if len(_TERM_RUNNERS) >= _MAX_TERM_RUNNERS:
             _TERM_RUNNERS.pop(next(iter(_TERM_RUNNERS)))
         _TERM_RUNNERS[key] = (spec.model, fn)  # holding the model keeps its id unique
     fn = _TERM_RUNNERS[key][1]
-    return lambda flat, sigma: fn(flat, sigma, traced)
+    return lambda flat, sigma, *per_rows: fn(flat, sigma, traced, *per_rows)
 
 
 #: Working-set budget (array elements, pixels included) of one chunk of multivariate
@@ -885,12 +894,26 @@ def _expansion_batch(k: int, n_pix: int, batch_size: int) -> int:
     return int(max(1, min(batch_size, max(_EXPANSION_MIN_CHUNK, rows))))
 
 
-def _batched_terms(spec, flat: jax.Array, sigma: jax.Array, order: int, batch_size: int = 4096):
-    """Bias terms of ``spec``'s model at each row of ``flat`` (noise ``sigma`` per row), in chunks."""
+def _batched_terms(spec, flat: jax.Array, sigma: jax.Array, order: int, batch_size: int = 4096, rows: np.ndarray | None = None):
+    """Bias terms of ``spec``'s model at each row of ``flat`` (noise ``sigma`` per row), in
+    chunks. ``rows``: the fitted galaxies the rows are (their per-galaxy arguments; ``None``:
+    every galaxy, in order)."""
     flat = jnp.asarray(flat)
     if order == 2:
         batch_size = _expansion_batch(flat.shape[-1], _stamp_pixels(spec, sigma), batch_size)
-    return map_chunks(_terms_runner(spec, order), (flat, jnp.asarray(sigma)), batch_size)
+    kwargs = spec.model_kwargs if rows is None else take_kwargs(spec.model_kwargs, rows)
+    check_per_galaxy(kwargs, flat.shape[0])
+    per_rows, _ = per_galaxy_leaves(kwargs)
+    return map_chunks(_terms_runner(spec, order), (flat, jnp.asarray(sigma), *per_rows), batch_size)
+
+
+def _noise_map(sigma: jax.Array, stamp: tuple[int, int] | None) -> jax.Array:
+    """One galaxy's noise as the model sees it in the bias terms: a scalar ``sigma`` broadcast
+    to the fitted stamp shape (``stamp``), so that a model evaluated without its image (the
+    terms integrate over the data) renders the stamp it was fitted on, not a default one."""
+    if stamp is None or jnp.ndim(sigma) >= 2:
+        return sigma
+    return jnp.broadcast_to(sigma, tuple(stamp))
 
 
 def _stamp_pixels(spec, sigma) -> int:
@@ -900,7 +923,7 @@ def _stamp_pixels(spec, sigma) -> int:
     sigma0 = jax.ShapeDtypeStruct(np.shape(sigma)[1:], jnp.result_type(float))
 
     def obs_shape(p, sig):
-        tr = _trace(spec.model, p, "image", noise_sigma=sig, **spec.model_kwargs)
+        tr = _trace(spec.model, p, "image", noise_sigma=_noise_map(sig, spec.stamp), **row_kwargs(spec.model_kwargs, 0))
         return tr["image"]["value"] if "image" in tr else jnp.zeros(())
 
     return max(1, int(np.prod(jax.eval_shape(obs_shape, template, sigma0).shape)))
@@ -1001,7 +1024,7 @@ def fit_and_correct(model: Callable, images: jax.Array, *, noise_sigma: jax.Arra
     b, p = np.array(b), np.array(p)
     redo = np.flatnonzero(~fast_rows)
     if redo.size:
-        terms = _batched_terms(fit.spec, fit.flat[redo], fit.noise_sigma[redo], 1)
+        terms = _batched_terms(fit.spec, fit.flat[redo], fit.noise_sigma[redo], 1, rows=redo)
         b[redo], p[redo] = np.asarray(terms.first_order), np.asarray(terms.prior)
     b, p = jnp.asarray(b), jnp.asarray(p)
     return fit, _corrected(fit, fit.flat - b - p, b, p)
@@ -1122,19 +1145,22 @@ def correct_global(fit: MapFit, truth: jax.Array | None = None, *, order: int = 
         raise ShapesValueError("fit has no converged galaxy to average")
     raw = fit.flat[valid]
     sig = fit.noise_sigma
+    rows = None
     if truth is None:
-        sample, sample_sigma = raw, sig[valid]
+        sample, sample_sigma, rows = raw, sig[valid], np.flatnonzero(valid)
     else:
         sample = jnp.atleast_2d(jnp.asarray(truth, dtype=jnp.float64))
         if sample.shape[-1] != fit.flat.shape[-1]:
             raise ShapesValueError(f"truth must be (m, {fit.flat.shape[-1]}) flattened parameters, got shape {sample.shape}")
         if sample.shape[0] == fit.flat.shape[0]:
             sample_sigma = sig
+        elif split_per_galaxy(fit.spec.model_kwargs)[1]:
+            raise ShapesValueError("truth: with per-galaxy model arguments (per_galaxy) give one truth row per fitted galaxy")
         elif bool(jnp.all(sig == sig[:1])):
             sample_sigma = jnp.broadcast_to(sig[:1], (sample.shape[0],) + sig.shape[1:])
         else:
             raise ShapesValueError("truth: with per-galaxy noise levels give one truth row per fitted galaxy")
-    terms = _batched_terms(fit.spec, sample, sample_sigma, order)
+    terms = _batched_terms(fit.spec, sample, sample_sigma, order, rows=rows)
     gb = _average(_bias_of_order(terms, order), weights)
     n = raw.shape[0]
     mean = jnp.mean(raw, axis=0)

@@ -47,6 +47,7 @@ from ._xla import jit
 from .errors import ShapesShapeError, ShapesValueError, check_positive, require_x64
 from .fit import FitSpec, FitStatus, MapFit, _abstract_sites, _freeze, _Ref, _stable_key, default_threads, fit_map, map_chunks
 from .fit.api import _model_kwargs, prepare
+from .fit.per_galaxy import check_per_galaxy, per_galaxy_leaves, refuse_per_galaxy, split_per_galaxy
 
 __all__ = [
     "METHODS",
@@ -214,7 +215,7 @@ def _nuts_chunk(images, sigmas, t_maps, h_maps, index, key, *, flat, both_fn, **
     keys = jax.vmap(jax.random.fold_in, in_axes=(None, 0))(key, index)
     t0, kcs = jax.vmap(partial(_nuts_starts, flat=flat, **settings))(images, sigmas, t_maps, h_maps, keys)
     g, c = t0.shape[:2]
-    per_chain = lambda x: jnp.repeat(x, c, axis=0)  # noqa: E731  (galaxy-major, as t0.reshape)
+    per_chain = lambda x: jax.tree_util.tree_map(lambda a: jnp.repeat(a, c, axis=0), x)  # noqa: E731  (galaxy-major, as t0.reshape)
     u, div, nsteps, acc, energy, pe, step_size, warm_steps = jax.tree_util.tree_map(
         lambda x: x.reshape((g, c) + x.shape[1:]),
         jax.vmap(partial(_nuts_chain, flat=flat, **settings))(
@@ -500,7 +501,9 @@ def sample(
         model_kwargs: fixed keyword arguments of ``model``, kept apart from this function's
             options (a model keyword named like one of them goes here).
         **kwargs: more fixed arguments of ``model`` (``flux=``, ``prior=``, ``free=``, ...),
-            merged with ``model_kwargs``.
+            merged with ``model_kwargs``. An argument marked
+            :func:`~numpyro_shapes.fit.per_galaxy` (e.g. ``psf=per_galaxy(stars)``) gives each
+            galaxy's sampler its own value.
 
     Returns:
         ArviZ data (``InferenceData`` on ArviZ 0.2x, ``DataTree`` on
@@ -543,7 +546,9 @@ def sample(
     if fit.flat.shape[0] != n:
         raise ShapesShapeError(f"fit has {fit.flat.shape[0]} galaxies but images has {n}")
     sig = fit.noise_sigma
-    flat = _flat_model(model, model_kwargs, imgs[0], sig[0])
+    given_kwargs = model_kwargs
+    model, model_kwargs, rows = _per_galaxy_model(model, model_kwargs, n)
+    flat = _flat_model(model, model_kwargs, imgs[0], _noise_row(sig, rows, 0))
     if flat.flat_names != tuple(fit.spec.flat_names):
         raise ShapesValueError(f"fit parameters {fit.spec.flat_names} do not match the model's {flat.flat_names}")
     if method == "nuts":
@@ -559,10 +564,55 @@ def sample(
     # Chunks run from default_threads() threads, as fit_map's do (docs/posterior.md). On jaxlib
     # 0.10/0.11 the sampler's batched LAPACK calls are chained inside its program
     # (_xla.serialise_lapack), so the threads' programs cannot deadlock the CPU runtime's pool.
-    out = map_chunks(lambda *a: run(*a, key), (imgs, sig, fit.flat, fit.hessian, jnp.arange(n)), bs, threads=default_threads())
+    def chunk(im, s, t, h, index, *r):  # the noise carries the per-galaxy arguments' rows (_per_galaxy_model)
+        return run(im, (s, r) if rows else s, t, h, index, key)
+
+    out = map_chunks(chunk, (imgs, sig, fit.flat, fit.hessian, jnp.arange(n), *rows), bs, threads=default_threads())
     out = {k: np.asarray(v) for k, v in out.items()}
-    return _assemble(method, flat, fit, out, r_hat_max=r_hat_max, ess_min=ess_min, k_max=k_max, num_chains=int(num_chains), model_kwargs=model_kwargs,
-                     images=np.asarray(imgs))
+    return _assemble(method, flat, fit, out, r_hat_max=r_hat_max, ess_min=ess_min, k_max=k_max, num_chains=int(num_chains),
+                     model_kwargs=given_kwargs, images=np.asarray(imgs))
+
+
+#: Models with per-galaxy arguments (:func:`_per_galaxy_model`), one object per (model, layout):
+#: the samplers' cache keys hold the model by identity, so a repeated call reuses its program.
+_ROW_MODELS: dict = {}
+
+
+class _RowModel:
+    """``model`` whose per-galaxy arguments travel with the noise: called with
+    ``noise_sigma=(sigma, rows)`` (``rows``: the leaves of one galaxy's values, ``tree`` their
+    structure), it is ``model(noise_sigma=sigma, **kwargs, **unflatten(tree, rows))``. Every
+    sampler here already takes one noise per galaxy, batched with its image, so the rows are
+    batched and chunked with the images without a new argument anywhere."""
+
+    def __init__(self, model, tree):
+        self.model, self.tree = model, tree
+
+    def __call__(self, image=None, *, noise_sigma, **kwargs):
+        sigma, rows = noise_sigma
+        return self.model(image=image, noise_sigma=sigma, **kwargs, **jax.tree_util.tree_unflatten(self.tree, list(rows)))
+
+
+def _per_galaxy_model(model, model_kwargs: dict, n: int):
+    """``(model, shared_kwargs, rows)``: with :func:`~numpyro_shapes.fit.per_galaxy` arguments, the
+    :class:`_RowModel` of ``model`` and the leaves of their values (galaxy axis first); without,
+    ``(model, model_kwargs, ())``."""
+    shared, per = split_per_galaxy(model_kwargs)
+    if not per:
+        return model, model_kwargs, ()
+    check_per_galaxy(model_kwargs, n)
+    rows, tree = per_galaxy_leaves(model_kwargs)
+    key = (_Ref(model), str(tree))
+    if key not in _ROW_MODELS:
+        if len(_ROW_MODELS) >= _MAX_RUNNERS:
+            _ROW_MODELS.pop(next(iter(_ROW_MODELS)))
+        _ROW_MODELS[key] = _RowModel(model, tree)
+    return _ROW_MODELS[key], shared, tuple(jnp.asarray(r) for r in rows)
+
+
+def _noise_row(sig, rows: tuple, i: int):
+    """Galaxy ``i``'s noise as the (row) model takes it."""
+    return (sig[i], tuple(r[i] for r in rows)) if rows else sig[i]
 
 
 #: Compiled samplers by (method, model, arguments, settings); the oldest goes when
@@ -831,8 +881,9 @@ def check_consistency(
     sig = jnp.asarray(fit.noise_sigma) if fit is not None else None
     if sig is None:
         raise ShapesValueError("check_consistency needs fit= (the MapFit the sampler started from, for its noise and bias terms)")
-    flat = _flat_model(model, model_kwargs, imgs[0], sig[0])
-    lp_fn = _log_density_fn(model, model_kwargs, flat)
+    row_model, shared, per_rows = _per_galaxy_model(model, model_kwargs, n)
+    flat = _flat_model(row_model, shared, imgs[0], _noise_row(sig, per_rows, 0))
+    lp_fn = _log_density_fn(row_model, shared, flat)
     dg = _group(idata, "diagnostics")
     trusted = np.asarray(dg["mixed"].values if "mixed" in dg else dg["reliable"].values, dtype=bool)
     converged = status == FitStatus.CONVERGED
@@ -844,7 +895,8 @@ def check_consistency(
     ss = _group(idata, "sample_stats")
     lpd = np.moveaxis(np.asarray(ss["log_density"].values), 2, 0).reshape(n, -1)
     best = t[np.arange(n), np.argmax(np.where(np.isfinite(lpd), lpd, -np.inf), -1)]
-    refined = np.asarray(map_chunks(jit(jax.vmap(lambda t0, im, s: _refine(lp_fn, t0, im, s))), (jnp.asarray(best), imgs, sig), batch_size))
+    refine = jax.vmap(lambda t0, im, s, *r: _refine(lp_fn, t0, im, (s, r) if per_rows else s))
+    refined = np.asarray(map_chunks(jit(refine), (jnp.asarray(best), imgs, sig, *per_rows), batch_size))
     mu, cov = _weighted_cov(t, lw)
     sd = np.sqrt(np.maximum(np.diagonal(cov, axis1=1, axis2=2), 1e-300))
     dist = np.max(np.abs(refined - t_map) / sd, -1)
@@ -995,6 +1047,7 @@ def sbc(
     import inspect
 
     require_x64("posterior.sbc")
+    refuse_per_galaxy(kwargs, "posterior.sbc")  # it simulates its own galaxies
     if int(n_stamps) < bins:
         raise ShapesValueError(f"n_stamps must be >= bins ({bins}), got {n_stamps!r}")
     sample_args = set(inspect.signature(sample).parameters) - {"model", "images", "noise_sigma", "model_kwargs"}

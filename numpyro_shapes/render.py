@@ -117,16 +117,20 @@ def covariance(e: jax.Array, size: jax.Array, psf_sigma: jax.Array | None = None
     return jnp.stack([row0, row1], axis=-2)
 
 
+@jit(inline_when_traced=True)
 def flux_from_peak(e: jax.Array, size: jax.Array, peak: jax.Array = 1.0) -> jax.Array:
     r"""Total flux for peak surface brightness $I_0$: $S_T = 2\pi\sqrt{\det Q}\,I_0 = \pi r^2\sqrt{1-|e|^2}\,I_0$.
 
-    The paper fixes $I_0 = 1$ (intrinsic profile, before any PSF).
+    The paper fixes $I_0 = 1$ (intrinsic profile, before any PSF). On concrete arrays one
+    compiled program per argument shape (not one per operation); inside a traced program its
+    operations inline.
     """
     e = jnp.asarray(e)
     mod2 = jnp.sum(e**2, axis=-1)
     return jnp.pi * jnp.asarray(size) ** 2 * jnp.sqrt(1.0 - mod2) * peak
 
 
+@jit(inline_when_traced=True)
 def peak_from_flux(e: jax.Array, size: jax.Array, flux: jax.Array) -> jax.Array:
     r"""Peak surface brightness $I_0 = S_T / (2\pi\sqrt{\det Q})$ (inverse of :func:`flux_from_peak`)."""
     return flux / flux_from_peak(e, size, 1.0)

@@ -19,12 +19,14 @@ errors, as the paper exploits).
 
 from __future__ import annotations
 
+import functools
 from typing import NamedTuple, Sequence
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
+from ._xla import jit
 from .distributions import EllipticityPrior, EllipticityPrior1D
 from .errors import ShapesShapeError, ShapesValueError, check_ellipticity, check_integer, check_positive
 from .models import render_mean
@@ -81,6 +83,13 @@ def _quad_order(e, size, setup: Setup) -> int:
 
 def reference_norm(setup: Setup = PAPER) -> float:
     r"""$\sqrt{\sum_i I_i(\beta_0)^2}$ of the setup's reference galaxy (numerator of $\nu$)."""
+    try:
+        return _cached_reference_norm(setup)
+    except TypeError:  # a setup holding arrays (unhashable): rendered every time
+        return _reference_norm(setup)
+
+
+def _reference_norm(setup: Setup) -> float:
     e = np.asarray(setup.e_ref, float)
     img = render_mean(
         jnp.asarray(e), jnp.asarray(setup.size), setup.flux(jnp.asarray(e)), jnp.zeros(2),
@@ -88,6 +97,11 @@ def reference_norm(setup: Setup = PAPER) -> float:
         quad_order=_quad_order(e, setup.size, setup),
     )
     return float(jnp.sqrt(jnp.sum(img**2)))
+
+
+#: :func:`reference_norm` rendered once per setup (a NamedTuple of numbers) and process: every
+#: :func:`noise_sigma_for_snr` would otherwise render it again.
+_cached_reference_norm = functools.lru_cache(maxsize=64)(_reference_norm)
 
 
 def noise_sigma_for_snr(snr: float | jax.Array, setup: Setup = PAPER) -> jax.Array:
@@ -123,17 +137,20 @@ class Stamps(NamedTuple):
 
 
 def _truth(e, setup: Setup, size, flux, centroid):
-    e = jnp.atleast_2d(jnp.asarray(e, dtype=float))
+    """The true parameters as ``(n, 2)``, ``(n,)``, ``(n,)``, ``(n, 2)`` float64 arrays, checked.
+    Shaped on the host (numpy): eager ``jnp`` reshapes would compile a small program for
+    every new count of galaxies."""
+    e = np.atleast_2d(np.asarray(e, dtype=float))
     if e.ndim != 2 or e.shape[-1] != 2:
-        raise ShapesShapeError(f"e must be (2,) or (n, 2), got shape {jnp.shape(e)}")
+        raise ShapesShapeError(f"e must be (2,) or (n, 2), got shape {np.shape(e)}")
     check_ellipticity("e", e)
     n = e.shape[0]
-    size = jnp.broadcast_to(jnp.asarray(setup.size if size is None else size, dtype=float), (n,))
+    size = np.broadcast_to(np.asarray(setup.size if size is None else size, dtype=float), (n,))
     check_positive("size", size)
-    flux = flux_from_peak(e, size, setup.peak) if flux is None else jnp.asarray(flux, dtype=float)
-    flux = jnp.broadcast_to(flux, (n,))
-    centroid = jnp.broadcast_to(jnp.asarray((0.0, 0.0) if centroid is None else centroid, dtype=float), (n, 2))
-    return e, size, flux, centroid
+    flux = np.asarray(flux_from_peak(e, size, setup.peak) if flux is None else np.asarray(flux, dtype=float))
+    flux = np.broadcast_to(flux, (n,))
+    centroid = np.broadcast_to(np.asarray((0.0, 0.0) if centroid is None else centroid, dtype=float), (n, 2))
+    return tuple(jnp.asarray(a) for a in (e, size, flux, centroid))
 
 
 def noiseless_stamps(
@@ -200,8 +217,13 @@ def noisy_stamps(
     sigma = noise_sigma_for_snr(snr, setup) if snr is not None else jnp.asarray(noise_sigma, dtype=float)
     check_positive("noise_sigma", sigma)
     clean = noiseless_stamps(e, setup=setup, size=size, flux=flux, centroid=centroid)
-    noise = jax.random.normal(key, clean.image.shape, dtype=clean.image.dtype)
-    return clean._replace(image=clean.image + sigma * noise, noise_sigma=jnp.asarray(sigma))
+    return clean._replace(image=_add_noise(key, clean.image, jnp.asarray(sigma)), noise_sigma=jnp.asarray(sigma))
+
+
+@jit
+def _add_noise(key: jax.Array, image: jax.Array, sigma: jax.Array) -> jax.Array:
+    r"""$d_p = \mu_p + \sigma_n\,\epsilon_p$, $\epsilon_p \sim N(0, 1)$ iid from ``key``: one compiled program per stamp batch shape."""
+    return image + sigma * jax.random.normal(key, image.shape, dtype=image.dtype)
 
 
 def ring(n: int, e_mod: float, *, angle0: float = 0.0) -> jax.Array:
@@ -222,8 +244,9 @@ def ring(n: int, e_mod: float, *, angle0: float = 0.0) -> jax.Array:
     check_integer("n", n, minimum=2)
     if not (0.0 <= float(e_mod) < 1.0):
         raise ShapesValueError(f"e_mod must lie in [0, 1), got {e_mod!r}")
-    theta = angle0 + jnp.pi * jnp.arange(int(n)) / n
-    return e_mod * jnp.stack([jnp.cos(2.0 * theta), jnp.sin(2.0 * theta)], axis=-1)
+    # on the host: eager jnp would compile a few small programs for every new n
+    theta = float(angle0) + np.pi * np.arange(int(n)) / n
+    return jnp.asarray(float(e_mod) * np.stack([np.cos(2.0 * theta), np.sin(2.0 * theta)], axis=-1))
 
 
 def rotated_pairs(e: jax.Array) -> jax.Array:

@@ -323,3 +323,26 @@ def test_fit_and_correct_is_fit_map_then_correct(key):
         kw_r.pop(k)
     fit_r, cor_r = fit_and_correct(galaxy_model, img, **kw_r)
     np.testing.assert_allclose(cor_r.estimate, correct(fit_r).estimate, rtol=0, atol=0)
+
+
+def test_correct_renders_the_fitted_stamp_shape_with_one_noise_value():
+    """correct() evaluates the model without its image. With one noise value for every pixel
+    the model cannot read the stamp shape from the noise either, and galaxy_model fell back to
+    its 10 x 10 default: the terms of a fit on 16 x 16 stamps were those of a 10 x 10 stamp
+    (1% off for this galaxy). The reference is noise_bias at each mode with shape=(16, 16)."""
+    from numpyro_shapes import fit_map, models, profile_mixture
+
+    e = jnp.array([[0.2, 0.1], [-0.1, 0.3]])
+    exp = profile_mixture("exp")  # an exponential's wings reach past 10 x 10
+    clean = jax.vmap(lambda t: models.render_mean(t, 1.5, 1.0, jnp.zeros(2), shape=(16, 16), mixture=exp))(e)
+    images = clean + 2e-3 * jax.random.normal(jax.random.PRNGKey(5), clean.shape)
+    kw = dict(size=1.5, flux=1.0, profile="exp")
+    fit = fit_map(galaxy_model, images, noise_sigma=2e-3, method="fast", **kw)
+    cor = correct(fit)
+    assert fit.spec.stamp == (16, 16)
+    for i in range(2):
+        at = {"e": fit.params["e"][i]}
+        want = noise_bias(galaxy_model, at, noise_sigma=2e-3, shape=(16, 16), **kw).first_order
+        default = noise_bias(galaxy_model, at, noise_sigma=2e-3, **kw).first_order  # the 10 x 10 stamp
+        np.testing.assert_allclose(np.asarray(cor.noise[i]), np.asarray(want), rtol=1e-9)
+        assert float(jnp.max(jnp.abs(default - want)) / jnp.max(jnp.abs(want))) > 1e-3  # the test can tell

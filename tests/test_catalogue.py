@@ -419,8 +419,8 @@ def test_psf_image_in_the_input_is_fitted_and_used(tmp_path):
     np.savez(tmp_path / "nan.npz", images=images, noise_sigma=sigma, psf=np.where(np.arange(21) == 10, np.nan, star))
     with pytest.raises(ShapesValueError, match="the PSF image of .*nan.npz"):
         cat.run_catalogue(tmp_path / "nan.npz", tmp_path / "x.parquet", **kw)
-    np.savez(tmp_path / "per_object.npz", images=images, noise_sigma=sigma, psf=np.stack([star] * len(images)))
-    with pytest.raises(ShapesShapeError, match="one PSF image per object"):
+    np.savez(tmp_path / "per_object.npz", images=images, noise_sigma=sigma, psf=np.stack([star] * (len(images) + 1)))
+    with pytest.raises(ShapesShapeError, match="one PSF image per object needs shape"):
         cat.read_stamps(tmp_path / "per_object.npz")
     np.savez(tmp_path / "tiny.npz", images=images, noise_sigma=sigma, psf=star[:2, :2])
     with pytest.raises(ShapesShapeError, match=r"psf .* at least 3 x 3"):
@@ -430,3 +430,50 @@ def test_psf_image_in_the_input_is_fitted_and_used(tmp_path):
                      (dict(psf_sigma=0.0), "psf_sigma")):
         with pytest.raises(ShapesValueError, match=msg):
             cat.run_catalogue(tmp_path / "stamps.npz", tmp_path / "x.parquet", **{**kw, **bad})
+
+
+def test_one_star_per_object(tmp_path):
+    """An input with one PSF image per object, ``psf`` of shape (n, py, px): with
+    ``psf_model="pixel"`` each object is fitted through its own star (fit_map with
+    ``psf=per_galaxy(stars)``, row for row), a star that is not usable (NaN) flags only its
+    object, and the mixture (one fit per star) is refused by name, as is a star count that is
+    not the object count."""
+    import pyarrow.parquet as pq
+
+    from numpyro_shapes import fit_map, galaxy_model, per_galaxy
+    from numpyro_shapes.pixel_psf import pixel_psf, pixel_psf_image
+    from numpyro_shapes.profiles import PSFMixture, profile_mixture
+    from numpyro_shapes.psf import psf_image
+
+    e = np.array([[0.2, 0.1], [-0.3, 0.05], [0.0, -0.25], [0.1, 0.2], [-0.15, -0.1]])
+    covs = [w**2 * np.array([[1.0 + a, b], [b, 1.0 - a]]) for w, a, b in ((0.9, 0.0, 0.0), (1.2, 0.05, -0.02), (1.0, -0.04, 0.03),
+                                                                       (1.4, 0.02, 0.05), (0.8, 0.0, -0.04))]
+    stars = np.stack([np.asarray(psf_image(PSFMixture(jnp.ones(1), jnp.asarray(c)[None]), shape=(21, 21))) for c in covs])
+    clean = np.stack([np.asarray(pixel_psf_image(jnp.asarray(ei), 1.5, 2.0, profile_mixture("exp"), pixel_psf(s), shape=(16, 16)))
+                      for ei, s in zip(e, stars)])
+    sigma = np.full(len(e), 2e-3)
+    images = clean + sigma[:, None, None] * np.random.default_rng(3).standard_normal(clean.shape)
+    bad = stars.copy()
+    bad[3, 10, 10] = np.nan
+    np.savez(tmp_path / "stamps.npz", images=images, noise_sigma=sigma, psf=bad)
+    src = cat.read_stamps(tmp_path / "stamps.npz")
+    assert src.per_object_psf and src.read_psf(1, 3).shape == (2, 21, 21)
+    kw = dict(estimators="mle", profile="exp", size=1.5, flux=2.0, chunk_size=4, progress=False)
+    cat.run_catalogue(tmp_path / "stamps.npz", tmp_path / "t.parquet", psf_model="pixel", keep_parts=True, **kw)
+    manifest = json.loads((tmp_path / "t.parquet.parts" / "manifest.json").read_text())
+    assert manifest["config"]["psf"] == {"per_object": True, "oversample": 1}
+    t = pq.read_table(tmp_path / "t.parquet")
+    names = list(t.column("mle_status_name").to_numpy(zero_copy_only=False))
+    assert names[3] == "NON_FINITE" and not t.column("mle_valid").to_numpy()[3]
+    assert [n for i, n in enumerate(names) if i != 3] == ["CONVERGED"] * 4
+    e_fit = np.stack([t.column("mle_e1").to_numpy(), t.column("mle_e2").to_numpy()], axis=1)
+    ok = np.arange(len(e)) != 3
+    direct = fit_map(galaxy_model, images[ok], noise_sigma=sigma[ok], psf=per_galaxy([pixel_psf(s) for s in stars[ok]]),
+                        profile="exp", size=1.5, flux=2.0)
+    np.testing.assert_allclose(e_fit[ok], np.asarray(direct.params["e"]), rtol=0, atol=1e-9)
+    np.testing.assert_allclose(t.column("snr").to_numpy()[ok], np.asarray(direct.s2n), rtol=1e-9)
+    with pytest.raises(ShapesValueError, match="one PSF image per object .* psf_model='pixel'"):
+        cat.run_catalogue(tmp_path / "stamps.npz", tmp_path / "m.parquet", **kw)
+    np.savez(tmp_path / "short.npz", images=images, noise_sigma=sigma, psf=stars[:3])
+    with pytest.raises(ShapesShapeError, match=r"one PSF image per object needs shape \(5, py, px\)"):
+        cat.read_stamps(tmp_path / "short.npz")

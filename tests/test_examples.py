@@ -67,7 +67,7 @@ def test_reproduce_paper_example_reuses_the_cache(tiny_reproduction, capsys):
     assert len(rep.claims) >= 25 and printed.count("ours") == len(rep.claims)
 
 
-def test_posterior_vs_map_runs(optimised_xla):
+def test_posterior_vs_map_runs():
     out = _load("posterior_vs_map").main(n=4, snr=15.0, num_samples=150)
     t = out["check"].table.set_index("check")
     assert out["nuts"]["posterior"]["e"].shape == (2, 150, 4, 2)

@@ -28,7 +28,7 @@ OLD_NAMES = (
 ).split()
 
 #: The package's modules in import order: each imports (within the package) only earlier ones.
-ORDER = ("contract", "results", "moments", "problem", "status", "screen", "robust", "fast", "chunks", "runners", "api")
+ORDER = ("contract", "results", "moments", "per_galaxy", "problem", "status", "screen", "robust", "fast", "chunks", "runners", "api")
 
 
 def test_every_name_of_the_old_module_is_importable_from_the_package():

@@ -328,7 +328,8 @@ def test_the_readmes_whole_path_runs(capsys):
     assert np.isfinite(err) and err > 0 and abs(m) < 4 * err
 
 
-@pytest.mark.parametrize("prior", [None, 0.3], ids=["mle", "map"])
+# a long statistical run: the MAP case (its prior terms) is in -m slow, the MLE case in the default run
+@pytest.mark.parametrize("prior", [None, pytest.param(0.3, marks=pytest.mark.slow)], ids=["mle", "map"])
 def test_corrected_covariance_is_the_scatter_of_corrected_estimates(prior):
     """Corrected.cov = F^{-1} (docs/derivations.md): over 1024 noise realisations of one galaxy
     at S/N 20, the sample variance of each corrected component equals the mean F^{-1} within

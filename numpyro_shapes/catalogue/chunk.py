@@ -69,7 +69,9 @@ def _profile_kwargs(config: CatalogueConfig) -> dict:
         kw["sersic_n"] = float(config.sersic_n)
     if config.psf_sigma is not None:
         kw["psf_sigma"] = float(config.psf_sigma)
-    if config.psf is not None and "image" in config.psf:  # a star image, convolved by FFT
+    if config.psf is not None and config.psf.get("per_object"):  # each object's own star: fit_chunk reads them
+        pass
+    elif config.psf is not None and "image" in config.psf:  # a star image, convolved by FFT
         kw["psf"] = config_psf(config.psf)  # a PixelPSF, its image already a JAX array
     elif config.psf is not None:
         mix = psf_mixture(config.psf)
@@ -166,7 +168,8 @@ def fit_chunk(source: StampSource, config: CatalogueConfig, start: int, stop: in
         sigma = np.where(finite.reshape((m,) + (1,) * (sigma.ndim - 1)), sigma, sigma[j])
 
     cols: dict[str, np.ndarray] = {"row": np.arange(start, stop, dtype=np.int64), "id": chunk.ids}
-    per_pixel = source.per_pixel_noise
+    # with noise maps, or one star per object, the S/N is the first estimator's fitted model's
+    per_pixel = source.per_pixel_noise or bool(config.psf is not None and config.psf.get("per_object"))
     if per_pixel:
         cols["noise_sigma"] = 1.0 / np.sqrt(np.mean(1.0 / sigma.reshape(m, -1) ** 2, axis=1))
     else:
@@ -176,11 +179,15 @@ def fit_chunk(source: StampSource, config: CatalogueConfig, start: int, stop: in
         else:
             cols["snr"] = np.asarray(snr_for_noise_sigma(sigma, _reference_setup(config, source.stamp_shape)))
     key = jax.random.PRNGKey(config.seed)
+    own_psf = {}
+    if config.psf is not None and config.psf.get("per_object"):
+        own_psf, usable = _objects_stars(source, start, stop, int(config.psf.get("oversample", 1)), finite)
+        finite = finite & usable
     for est in config.estimators:
         p = est
         if finite.any():
             fit = fit_map(galaxy_model, images, noise_sigma=sigma, method=config.method, batch_size="auto",
-                          key=key, nan_policy="flag", **_model_kwargs(config, est))
+                          key=key, nan_policy="flag", **_model_kwargs(config, est), **own_psf)
             cor = correct(fit, order=1)
             names = fit.spec.flat_names
             flat, hess = np.asarray(fit.flat), np.asarray(fit.hessian)
@@ -226,7 +233,7 @@ def fit_chunk(source: StampSource, config: CatalogueConfig, start: int, stop: in
         cols[f"{p}_status_name"] = np.array([FitStatus(int(s)).name for s in status], dtype=f"U{_STATUS_WIDTH}")
         cols[f"{p}_valid"] = valid
         cols[f"{p}_snr_model"] = snr_m
-    if per_pixel:  # S/N of the first estimator's fitted model over the noise maps
+    if per_pixel:  # S/N of the first estimator's fitted model over the noise (maps)
         cols["snr"] = cols[f"{config.estimators[0]}_snr_model"]
     order = ["row", "id", "snr", "noise_sigma"]
     out = {k: cols[k] for k in order}
@@ -234,6 +241,29 @@ def fit_chunk(source: StampSource, config: CatalogueConfig, start: int, stop: in
     for c in source.meta_columns:
         out[_meta_name(c, out)] = chunk.meta[c]
     return out
+
+
+def _objects_stars(source: StampSource, start: int, stop: int, oversample: int, finite: np.ndarray) -> tuple[dict, np.ndarray]:
+    """``({"psf": per_galaxy(PixelPSF)}, usable)``: the stars of rows ``[start, stop)``, each
+    normalised to unit sum, and which rows have a usable star (finite, total flux > 0). A row
+    whose star is not usable is not fitted (status ``NON_FINITE``, like a stamp with a NaN
+    pixel); its slot in the compiled batch takes another row's star, so no other row changes."""
+    import jax.numpy as jnp
+
+    from ..fit import per_galaxy
+    from ..pixel_psf import PixelPSF
+
+    stars = source.read_psf(start, stop)
+    m = stars.shape[0]
+    total = np.sum(np.where(np.isfinite(stars), stars, 0.0).reshape(m, -1), axis=1)
+    usable = np.all(np.isfinite(stars.reshape(m, -1)), axis=1) & (total > 0)
+    good = usable & finite
+    if good.any() and not good.all():
+        j = int(np.flatnonzero(good)[0])
+        stars, total = np.where(good[:, None, None], stars, stars[j]), np.where(good, total, total[j])
+    elif not good.any():  # nothing is fitted in this chunk
+        stars, total = np.ones_like(stars), np.full(m, float(stars[0].size))
+    return {"psf": per_galaxy(PixelPSF(jnp.asarray(stars / total[:, None, None]), int(oversample)))}, usable
 
 
 def _meta_name(c: str, existing) -> str:

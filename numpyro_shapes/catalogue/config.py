@@ -161,6 +161,12 @@ def make_config(
     )
 
 
+def _is_per_object(psf: Any) -> bool:
+    """The configuration's marker of one star per object, ``{"per_object": True, "oversample": q}``:
+    the stars are the input's, read with each chunk's stamps."""
+    return isinstance(psf, dict) and bool(psf.get("per_object"))
+
+
 def _is_pixel(psf: Any) -> bool:
     from ..pixel_psf import PixelPSF
 
@@ -171,6 +177,11 @@ def psf_json(psf: Any) -> dict:
     """A PSF as JSON lists (the configuration's ``psf``): a
     :class:`~numpyro_shapes.profiles.PSFMixture` as its amplitudes, covariances and offsets, a
     :class:`~numpyro_shapes.pixel_psf.PixelPSF` as its (unit-sum) image and ``oversample``."""
+    if _is_per_object(psf):
+        q = psf.get("oversample", 1)
+        if isinstance(q, bool) or not isinstance(q, (int, np.integer)) or int(q) < 1:
+            raise ShapesValueError(f"psf: a per-object PSF's oversample must be an integer >= 1, got {q!r}")
+        return {"per_object": True, "oversample": int(q)}
     if _is_pixel(psf):
         star = config_psf(psf)
         return {"image": np.asarray(star.image, float).tolist(), "oversample": int(star.oversample)}

@@ -401,7 +401,12 @@ def run_catalogue(
         raise ShapesValueError(f"psf_components applies to psf_model='mixture' only, got psf_components={psf_components!r}")
     source = read_stamps(input, meta=meta)
     psf_residual = None
-    if psf is None and psf_sigma is None and source.psf_shape is not None:
+    if psf is None and psf_sigma is None and source.per_object_psf:
+        if psf_model != "pixel":
+            raise ShapesValueError(f"{str(input)!r} holds one PSF image per object {source.psf_shape}: use psf_model='pixel' "
+                                   "(--psf-model pixel), which convolves each object with its own star by FFT")
+        kw["psf"] = {"per_object": True, "oversample": int(psf_oversample)}  # each chunk reads its objects' stars
+    elif psf is None and psf_sigma is None and source.psf_shape is not None:
         kw["psf"], psf_residual = _fit_file_psf(source, psf_components, psf_model, int(psf_oversample))
     elif psf_model == "pixel" and psf is None:
         raise ShapesValueError(f"psf_model='pixel' uses the input's PSF image, and {str(input)!r} has none"

@@ -128,19 +128,27 @@ class StampSource:
             sigma = nz
         return StampChunk(start, images, sigma, ids, meta)
 
-    def read_psf(self) -> np.ndarray | None:
-        """The file's PSF image ``(py, px)`` (float64), or ``None`` when it has none."""
+    @property
+    def per_object_psf(self) -> bool:
+        """True when the input holds one PSF image per object, ``(n, py, px)``."""
+        return self.psf_shape is not None and len(self.psf_shape) == 3
+
+    def read_psf(self, start: int | None = None, stop: int | None = None) -> np.ndarray | None:
+        """The file's PSF image ``(py, px)``, or with one per object its rows ``[start, stop)``
+        (``(stop - start, py, px)``; all of them without ``start``/``stop``), float64; ``None``
+        when it has none."""
         if self.psf_shape is None:
             return None
+        rows = slice(start, stop) if self.per_object_psf else slice(None)
         loc = self.locator
         if self.format == "fits":
             from astropy.io import fits
 
-            with fits.open(self.path, memmap=False) as hdul:
-                return np.asarray(hdul[loc["psf"]].data, dtype=np.float64)
+            with fits.open(self.path, memmap=True) as hdul:
+                return np.array(hdul[loc["psf"]].section[rows], dtype=np.float64)
         if self.format == "npz":
-            return np.asarray(_npz_member(self.path, loc["members"]["psf"]), dtype=np.float64)
-        return np.asarray(_zarr_group(self.path)[loc["members"]["psf"]][...], dtype=np.float64)
+            return np.asarray(_npz_member(self.path, loc["members"]["psf"])[rows], dtype=np.float64)
+        return np.asarray(_zarr_group(self.path)[loc["members"]["psf"]][rows], dtype=np.float64)
 
     def fingerprint(self) -> dict:
         """Size and SHA-256 of the input (and metadata) files, for the resume check."""
@@ -412,12 +420,12 @@ def _read_fits(p: Path) -> StampSource:
 
 
 def _check_psf_shape(name: str, shape: tuple, n: int) -> None:
-    """One PSF image for the file: ``(py, px)``, at least 3 x 3."""
-    if len(shape) == 3 and shape[0] == n:
-        raise ShapesShapeError(f"{name}: one PSF image per object {shape} is not supported yet; give one (py, px) "
-                               "image for the file (a catalogue per PSF, or fit_map with psf= per group)")
-    if len(shape) != 2 or min(shape) < 3:
-        raise ShapesShapeError(f"{name} must be one (py, px) image of at least 3 x 3 pixels, got shape {shape}")
+    """One PSF image for the file, ``(py, px)``, or one per object, ``(n, py, px)``; at least 3 x 3."""
+    if len(shape) == 3 and shape[0] != n:
+        raise ShapesShapeError(f"{name}: one PSF image per object needs shape ({n}, py, px) (one star per stamp), got {shape}")
+    if len(shape) not in (2, 3) or min(shape[-2:]) < 3:
+        raise ShapesShapeError(f"{name} must be one (py, px) image, or one per object (n, py, px), of at least 3 x 3 pixels, "
+                               f"got shape {shape}")
 
 
 def _split_members(p: Path, keys: Sequence[str], shape_of: Callable[[str], tuple], kind: str):

@@ -32,6 +32,7 @@ def column_descriptions(config: CatalogueConfig, *, per_pixel_noise: bool = Fals
         config: the run's configuration.
         per_pixel_noise: noise maps (``snr`` is then the fitted model's S/N).
     """
+    per_pixel_noise = per_pixel_noise or bool(config.psf is not None and config.psf.get("per_object"))  # no one reference galaxy
     d = {
         "row": ("", "row of the object in the input (0-based)"),
         "id": ("", "object id: the metadata's id column, else the row"),

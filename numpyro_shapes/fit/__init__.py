@@ -33,6 +33,8 @@ The package, one idea per module (imports flow down this list, never up):
   and observed site, seen under the package's;
 * ``results``: :class:`FitStatus`, :class:`FitSpec`, :class:`MapFit`;
 * ``moments``: :func:`image_moments`, :func:`adaptive_moments` (the starting values);
+* ``per_galaxy``: :func:`per_galaxy`, model arguments with one value per galaxy (a PSF per
+  object);
 * ``problem``: one galaxy as an optimisation problem (latent sites, objective, candidate
   starts) and :func:`gaussian_observation`;
 * ``status``: the diagnosis (status code, gradient norm, Newton decrement);
@@ -44,11 +46,12 @@ The package, one idea per module (imports flow down this list, never up):
 * ``api``: :func:`fit_map`.
 """
 
-from . import api, chunks, contract, fast, moments, problem, results, robust, runners, screen, status  # noqa: F401 (the modules, by name)
+from . import api, chunks, contract, fast, moments, per_galaxy, problem, results, robust, runners, screen, status  # noqa: F401 (the modules, by name)
 from .api import fit_map
 from .contract import canonical_model
 from .chunks import MIN_CHUNK, auto_batch_size, chunk_size, default_threads, map_chunks
 from .moments import Moments, adaptive_moments, image_moments, moments_ellipticity
+from .per_galaxy import PerGalaxy, per_galaxy
 from .problem import GaussianObservation, gaussian_observation
 from .results import ELLIPTICITY_SITES, FitSpec, FitStatus, MapFit
 from .robust import START_GROUP
@@ -72,6 +75,8 @@ __all__ = [
     "FitSpec",
     "MapFit",
     "fit_map",
+    "per_galaxy",
+    "PerGalaxy",
     "moments_ellipticity",
     "image_moments",
     "adaptive_moments",

@@ -4,6 +4,7 @@ runner, and the assembly of the :class:`~numpyro_shapes.fit.MapFit`."""
 
 from __future__ import annotations
 
+import dataclasses
 import inspect
 from typing import Any, Callable, NamedTuple
 
@@ -16,6 +17,7 @@ from ..inputs import as_stamps
 from .contract import canonical_model
 from .chunks import _FALLBACK_CHUNK, _REFIT_CHUNK, _run_chunks, _set_rows, auto_batch_size, chunk_size
 from .fast import FastFit, FastSettings
+from .per_galaxy import check_per_galaxy, row_kwargs, take_kwargs
 from .screen import SCREEN_ROTATED_NEAR
 from .problem import _spec_of
 from .results import ELLIPTICITY_SITES, FitStatus, MapFit, _site_index
@@ -313,6 +315,9 @@ def _fit_map(at_mode, model, images, noise_sigma, model_kwargs, opts: FitOptions
         raise ShapesValueError(f"nan_policy must be 'raise' or 'flag', got {opts.nan_policy!r}")
     images, sig, per_gal = _batch(images, noise_sigma, opts.nan_policy)
     n, ny, nx = images.shape
+    check_per_galaxy(model_kwargs, n)
+    # the checks and the layout read the first galaxy's arguments; the fit keeps them all
+    kwargs0 = row_kwargs(model_kwargs, 0)
     batch_size = opts.batch_size
     if not (isinstance(batch_size, str) and batch_size == "auto"):
         check_integer("batch_size", batch_size, minimum=1, note="or 'auto'")
@@ -321,10 +326,10 @@ def _fit_map(at_mode, model, images, noise_sigma, model_kwargs, opts: FitOptions
     # The first stamp, taken on the host: an eager ``images[0]`` compiles a slice for every new n.
     image0 = jax.device_put(np.asarray(images)[0])
     sig0 = jax.device_put(np.asarray(sig)[0]) if per_gal else sig
-    spec = _spec_of(model, model_kwargs, image0, sig0, key)
+    spec = dataclasses.replace(_spec_of(model, kwargs0, image0, sig0, key), model_kwargs=dict(model_kwargs), stamp=(int(ny), int(nx)))
     refusal = None
     if method == "auto":  # the fast path wherever it can take the model
-        refusal = _fast_refusal(model, model_kwargs, image0, sig0, key)
+        refusal = _fast_refusal(model, kwargs0, image0, sig0, key)
         method = "fast" if refusal is None else "robust"
     if isinstance(coarse_kwargs, str):
         coarse_kwargs = _auto_coarse(coarse_kwargs, model, model_kwargs, method, exact_steps)
@@ -343,7 +348,7 @@ def _fit_map(at_mode, model, images, noise_sigma, model_kwargs, opts: FitOptions
         boundary=float(opts.boundary), edge_radii=tuple(float(r) for r in opts.edge_radii),
     )
     if method == "fast":
-        _check_fixed_scale(model, model_kwargs, image0, sig0, key)
+        _check_fixed_scale(model, kwargs0, image0, sig0, key)
         coarse = tuple(sorted(dict(coarse_kwargs or {}).items()))
         if coarse and int(exact_steps) < 1:
             raise ShapesValueError("coarse_kwargs needs exact_steps >= 1 (the exact steps make the mode the model's own)")
@@ -378,8 +383,8 @@ def _fit_map(at_mode, model, images, noise_sigma, model_kwargs, opts: FitOptions
             refit = out is not None  # fixed-length chunks: one compilation however many rows come back
             imgs, sub = (host_images[rows], host_sig[rows] if per_gal else sig) if refit else (images, sig)
             bs = refit_bs if refit else int(batch_size)
-            got = _run_chunks(_runner(model, model_kwargs, settings_k, per_gal), imgs, sub, per_gal, bs, exact=refit,
-                              rows=(no_starts[rows],))
+            kw = take_kwargs(model_kwargs, rows) if refit else model_kwargs
+            got = _run_chunks(_runner(model, kw, settings_k, per_gal), imgs, sub, per_gal, bs, exact=refit, rows=(no_starts[rows],))
             out = got if out is None else _set_rows(out, rows, got)
             rows = rows[np.asarray(got.fit.status) != FitStatus.CONVERGED]
             if not rows.size:
@@ -394,7 +399,8 @@ def _fit_map(at_mode, model, images, noise_sigma, model_kwargs, opts: FitOptions
         if opts.fallback and redo.size:
             sub = host_sig[redo] if per_gal else sig
             bs = min(int(batch_size), _FALLBACK_CHUNK)  # fixed length: one compilation for any count
-            again = _run_chunks(_runner(model, model_kwargs, robust, per_gal), host_images[redo], sub, per_gal, bs, exact=True)
+            again = _run_chunks(_runner(model, take_kwargs(model_kwargs, redo), robust, per_gal), host_images[redo], sub, per_gal, bs,
+                                exact=True)
             out = _set_rows(out, redo, again)
             fast_rows[redo] = False
             if screen is not None:  # the robust path's modes get the same screen
@@ -405,7 +411,8 @@ def _fit_map(at_mode, model, images, noise_sigma, model_kwargs, opts: FitOptions
         extra, fast_rows = None, np.zeros(n, bool)
     out = _flag_low_information(out, spec)
     out = jax.tree_util.tree_map(jax.device_put, out)
-    noise_out = sig if per_gal else jnp.broadcast_to(sig, (n,) + sig.shape)
+    # on the host: an eager broadcast compiles a small program for every new count of galaxies
+    noise_out = sig if per_gal else jax.device_put(np.broadcast_to(np.asarray(sig), (n,) + sig.shape))
     return FitRun(MapFit(**out._asdict(), noise_sigma=noise_out, spec=spec), extra, fast_rows)
 
 
@@ -445,7 +452,8 @@ def _screen_fallback(out, extra, again, redo, fast_rows, spec, fast: FastSetting
         return out, extra, fast_rows
     sub = sig[rows] if per_gal else sig
     got = _fit_from(np.asarray(out.flat)[rows], rows, fast, images, sig, per_gal, model, model_kwargs, batch_size)
-    got, unresolved = _resolve_rivals(got, spec, fast, screen_gap, images[rows], sub, per_gal, model, model_kwargs, batch_size)
+    got, unresolved = _resolve_rivals(got, spec, fast, screen_gap, images[rows], sub, per_gal, model, take_kwargs(model_kwargs, rows),
+                                      batch_size)
     status = np.asarray(got.fit.status)
     keep = (status == FitStatus.CONVERGED) | (status == FitStatus.MULTIMODAL)
     take = jax.tree_util.tree_map(lambda a: np.asarray(a)[keep], got)
@@ -463,8 +471,8 @@ def _fit_from(starts: np.ndarray, rows: np.ndarray, fast: FastSettings, images: 
     parameters, flat) with the screen's second-fit settings (:func:`_rival_settings`), in
     fixed-length chunks: one compilation for any count of rows."""
     sub = sig[rows] if per_gal else sig
-    return _run_chunks(_runner(model, model_kwargs, _rival_settings(fast), per_gal), images[rows], sub, per_gal, batch_size,
-                       exact=True, rows=(starts,))
+    return _run_chunks(_runner(model, take_kwargs(model_kwargs, rows), _rival_settings(fast), per_gal), images[rows], sub, per_gal,
+                       batch_size, exact=True, rows=(starts,))
 
 
 def _resolve_rivals(out: FastFit, spec, fast: FastSettings, screen_gap: float, images: np.ndarray, sig, per_gal: bool,

@@ -163,6 +163,7 @@ class Runner(NamedTuple):
     program: Callable
     traced: dict
     plan: tuple | None = None
+    per_rows: tuple = ()  # per-galaxy model arguments' leaves (galaxy axis first): chunked with the images
 
     def __call__(self, images, sig, *rows):
         if self.plan is None:
@@ -176,13 +177,15 @@ _WARM: set = set()
 
 def _run_chunks(run: Runner, images, sig, per_gal: bool, batch_size: int, exact: bool = False, rows: tuple = ()):
     """Apply a compiled runner chunk by chunk (see :func:`map_chunks`); a shared ``sig`` is closed
-    over; ``rows``: further per-galaxy arrays (e.g. given starts), chunked with the images.
+    over; ``rows``: further per-galaxy arrays (e.g. given starts), chunked with the images, and
+    after them the runner's own per-galaxy model arguments (:attr:`Runner.per_rows`).
 
     The first call of a runner for a chunk shape runs its first chunk alone (it traces the
     model); later calls start every chunk on the threads at once, so a catalogue of a few
     chunks keeps the cores busy from the start."""
     n = images.shape[0]
     bs = _chunk_length(n, batch_size, exact)
+    rows = tuple(rows) + tuple(run.per_rows)  # the program takes them after the given rows
     dists = jax.tree_util.tree_map(lambda a: (jnp.shape(a), str(jnp.result_type(a))), run.traced)
     warm = (run.key, bs, images.shape[1:], str(images.dtype), jnp.shape(sig), per_gal, str(jax.tree_util.tree_structure(run.traced)),
             tuple(jax.tree_util.tree_leaves(dists)), tuple(np.shape(a)[1:] for a in rows))

@@ -55,6 +55,10 @@ class FitSpec:
     model_kwargs: dict = field(default_factory=dict)
     names: tuple[str, ...] = ()
     shapes: tuple[tuple[int, ...], ...] = ()
+    #: ``(ny, nx)`` of the fitted stamps (``None``: not recorded). The bias engine evaluates the
+    #: model without an image, so it gives the noise as a map of this shape: a model reads its
+    #: stamp shape from ``image`` or, failing that, from ``noise_sigma``.
+    stamp: tuple[int, int] | None = None
 
     @property
     def flat_names(self) -> tuple[str, ...]:

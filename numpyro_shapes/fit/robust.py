@@ -193,7 +193,7 @@ def _group_size(m: int) -> int:
     return math.gcd(m, START_GROUP)  # START_GROUP is a power of two
 
 
-def _robust_batch(images, sig, *, per_gal: bool, model, kwargs, opts: RobustSettings) -> GalaxyFit:
+def _robust_batch(images, sig, *, per_gal: bool, model, kwargs, opts: RobustSettings, per: dict | None = None) -> GalaxyFit:
     """The robust fit of a batch: candidates per galaxy (``vmap``), then BFGS, polish and
     diagnosis over every (galaxy, start) pair in groups of :data:`START_GROUP` (a
     ``lax.map`` over groups of a ``vmap``), then the pick per galaxy (``vmap``).
@@ -201,10 +201,16 @@ def _robust_batch(images, sig, *, per_gal: bool, model, kwargs, opts: RobustSett
     Each galaxy's result is the same as from a per-galaxy fit with its own ``vmap`` over starts
     (to rounding); BFGS's nested while loops are batched once, not twice (a ``vmap`` over starts
     inside the ``vmap`` over galaxies), which cuts the time to trace and compile the fit by
-    about a third."""
+    about a third. ``per``: model arguments with one value per galaxy
+    (:mod:`~numpyro_shapes.fit.per_galaxy`), ``{name: value}`` with the galaxy axis first,
+    batched with the images; galaxy ``i``'s model gets ``{**kwargs, **per[i]}``."""
+    per = {} if per is None else per
     s_ax = 0 if per_gal else None
-    static = dict(model=model, kwargs=kwargs, opts=opts)
-    starts = jax.vmap(partial(_fit_starts, **static), in_axes=(0, s_ax))(images, sig)
+
+    def with_row(stage):  # a stage of one galaxy, its own per-galaxy arguments merged in
+        return lambda *a: stage(*a[:-1], model=model, kwargs={**kwargs, **a[-1]}, opts=opts)
+
+    starts = jax.vmap(with_row(_fit_starts), in_axes=(0, s_ax, 0))(images, sig, per)
     x0s = starts.x0
     n, n_s = x0s.shape[:2]
     m = n * n_s
@@ -213,12 +219,13 @@ def _robust_batch(images, sig, *, per_gal: bool, model, kwargs, opts: RobustSett
     def grouped(a):  # galaxy-major pairs, as x0s.reshape, in (m // b, b) groups
         return jnp.repeat(a, n_s, axis=0).reshape((m // b, b) + a.shape[1:])
 
-    one = partial(_fit_from_start, **static)
+    one = with_row(_fit_from_start)
     x0g = x0s.reshape((m // b, b) + x0s.shape[2:])
+    per_g = jax.tree_util.tree_map(grouped, per)
     if per_gal:
-        ends = jax.lax.map(lambda a: jax.vmap(one)(*a), (grouped(images), grouped(sig), x0g, grouped(starts.f_scale)))
+        ends = jax.lax.map(lambda a: jax.vmap(one)(*a), (grouped(images), grouped(sig), x0g, grouped(starts.f_scale), per_g))
     else:
-        ends = jax.lax.map(lambda a: jax.vmap(one, in_axes=(0, None, 0, 0))(a[0], sig, a[1], a[2]),
-                           (grouped(images), x0g, grouped(starts.f_scale)))
+        ends = jax.lax.map(lambda a: jax.vmap(one, in_axes=(0, None, 0, 0, 0))(a[0], sig, a[1], a[2], a[3]),
+                           (grouped(images), x0g, grouped(starts.f_scale), per_g))
     ends = jax.tree_util.tree_map(lambda a: a.reshape((n, n_s) + a.shape[2:]), ends)
-    return jax.vmap(partial(_fit_pick, **static), in_axes=(0, s_ax, 0, 0))(images, sig, ends, starts.order)
+    return jax.vmap(with_row(_fit_pick), in_axes=(0, s_ax, 0, 0, 0))(images, sig, ends, starts.order, per)

@@ -28,6 +28,7 @@ from .._xla import jit
 from ..errors import ShapesValueError
 from .chunks import _WARM, Runner
 from .fast import FastSettings, _fast_path_refusal, _fit_one_fast, split_plan
+from .per_galaxy import per_galaxy_leaves, split_per_galaxy
 from .robust import RobustSettings, _robust_batch
 
 
@@ -155,31 +156,42 @@ def _runner(model: Callable, kwargs: dict, settings: RobustSettings | FastSettin
     arguments and settings (cached on their values); Distribution arguments are traced. The
     settings' type picks the path: :class:`RobustSettings` or :class:`FastSettings`. A fast
     pass's :class:`~numpyro_shapes.fit.fast.FastPlan` is an argument of its program, not part
-    of the key (:func:`~numpyro_shapes.fit.fast.split_plan`): the passes of a call share it."""
-    traced, static = _split_distributions(kwargs)
+    of the key (:func:`~numpyro_shapes.fit.fast.split_plan`): the passes of a call share it.
+    :class:`~numpyro_shapes.fit.per_galaxy.PerGalaxy` arguments (one value per galaxy; ``kwargs``
+    must then be the arguments of exactly the images the runner is given) are row arguments of
+    the program (:attr:`Runner.per_rows`), batched with the images; their structure is in the key."""
+    shared, _ = split_per_galaxy(kwargs)
+    rows, per_tree = per_galaxy_leaves(kwargs)
+    traced, static = _split_distributions(shared)
     method = "robust" if isinstance(settings, RobustSettings) else "fast"
     plan = None
     if method == "fast":  # every pass of a call (quick, full, second fits) runs one program
         settings, first_exact, plan = split_plan(settings)
     key = (_Ref(model), _freeze(static), tuple(sorted(traced)), _freeze(settings), per_gal, method) + ((first_exact,) if plan is not None else ())
+    if rows:  # per-galaxy arguments: their names and structure (their values are row arguments)
+        key = key + (("per_galaxy", str(per_tree)),)
     if key not in _RUNNERS:
         if method == "robust":
 
-            def robust_fit(images, sig, dists):  # named: compilation logs say which program
-                return _robust_batch(images, sig, per_gal=per_gal, model=model, kwargs={**static, **dists}, opts=settings)
+            def robust_fit(images, sig, dists, *per_rows):  # named: compilation logs say which program
+                per = jax.tree_util.tree_unflatten(per_tree, per_rows) if per_rows else {}
+                return _robust_batch(images, sig, per_gal=per_gal, model=model, kwargs={**static, **dists}, opts=settings, per=per)
 
         else:
 
-            def fast_fit(images, sig, dists, plan, starts):  # starts: (n, k), read where plan.given_start
-                one = partial(_fit_one_fast, plan=plan, model=model, kwargs={**static, **dists}, opts=settings, first_exact=first_exact)
-                return jax.vmap(one, in_axes=(0, 0 if per_gal else None, 0))(images, sig, starts)
+            def fast_fit(images, sig, dists, plan, starts, *per_rows):  # starts: (n, k), read where plan.given_start
+                def one(image, s, start, *row):
+                    kw = {**static, **dists, **(jax.tree_util.tree_unflatten(per_tree, row) if row else {})}
+                    return _fit_one_fast(image, s, start, plan, model=model, kwargs=kw, opts=settings, first_exact=first_exact)
+
+                return jax.vmap(one, in_axes=(0, 0 if per_gal else None, 0) + (0,) * len(per_rows))(images, sig, starts, *per_rows)
 
         if len(_RUNNERS) >= _MAX_RUNNERS:
             old = next(iter(_RUNNERS))
             _RUNNERS.pop(old)
             _WARM.difference_update({w for w in _WARM if w[0] == old})  # a new jit object traces again
         _RUNNERS[key] = jit(robust_fit if method == "robust" else fast_fit, store_key=_stable_key(key))
-    return Runner(key, _RUNNERS[key], traced, plan)
+    return Runner(key, _RUNNERS[key], traced, plan, rows)
 
 
 #: :func:`_check_fixed_scale`'s verdicts by (model, arguments, stamp shape, noise shape).
