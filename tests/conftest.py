@@ -166,7 +166,7 @@ def pytest_unconfigure(config):
 #: ArviZ 1.x): node-id prefixes of default-run tests covering render (against GalSim, and the
 #: renderer's derivative rules in forward and reverse mode), fit (fast and robust, fallback,
 #: compilation), the correction, posterior laplace-is and NUTS, hierarchical, the catalogue
-#: in process, and masks and weight maps. Each also runs in the default suite.
+#: in process, masks and weight maps, and a PSF per object. Each also runs in the default suite.
 SMOKE = (
     "tests/test_platform.py",
     "tests/test_render.py::test_matches_galsim_real_space",
@@ -190,6 +190,7 @@ SMOKE = (
     "tests/test_psf.py::test_galaxy_model_with_a_psf_mixture_is_mixture_image",
     "tests/test_pixel_psf.py::test_oversampled_gaussian_star_is_the_exact_pixel_integral",
     "tests/test_pixel_psf.py::test_derivatives_match_finite_differences",
+    "tests/test_per_galaxy.py::test_each_galaxy_is_fitted_and_corrected_through_its_own_star",
 )
 
 
