@@ -326,10 +326,10 @@ def test_fit_and_correct_is_fit_map_then_correct(key):
 
 
 def test_correct_renders_the_fitted_stamp_shape_with_one_noise_value():
-    """correct() evaluates the model without its image. With one noise value for every pixel
-    the model cannot read the stamp shape from the noise either, and galaxy_model fell back to
-    its 10 x 10 default: the terms of a fit on 16 x 16 stamps were those of a 10 x 10 stamp
-    (1% off for this galaxy). The reference is noise_bias at each mode with shape=(16, 16)."""
+    """correct() evaluates the model without its image; with one noise value for every pixel
+    the terms must still be those of the fitted 16 x 16 stamp, not galaxy_model's 10 x 10
+    default (which differs by > 1e-3 here). The reference is noise_bias at each mode with
+    shape=(16, 16)."""
     from numpyro_shapes import fit_map, models, profile_mixture
 
     e = jnp.array([[0.2, 0.1], [-0.1, 0.3]])

@@ -21,7 +21,7 @@ import numpy as np
 from .._xla import jit
 from ..errors import require_x64
 from ..fit import FitStatus
-from .config import _STATUS_WIDTH, _STEM_ORDER, _STEMS, CatalogueConfig, _config_json, _flat_names, config_psf, psf_mixture
+from .config import _STATUS_WIDTH, _STEM_ORDER, _STEMS, CatalogueConfig, _config_json, _flat_names, _is_per_object, config_psf, psf_mixture
 from .sources import StampSource
 
 #: Fixed ``galaxy_model`` arguments by (configuration, estimator), built once per process.
@@ -69,12 +69,11 @@ def _profile_kwargs(config: CatalogueConfig) -> dict:
         kw["sersic_n"] = float(config.sersic_n)
     if config.psf_sigma is not None:
         kw["psf_sigma"] = float(config.psf_sigma)
-    if config.psf is not None and config.psf.get("per_object"):  # each object's own star: fit_chunk reads them
-        pass
-    elif config.psf is not None and "image" in config.psf:  # a star image, convolved by FFT
-        kw["psf"] = config_psf(config.psf)  # a PixelPSF, its image already a JAX array
-    elif config.psf is not None:
-        mix = psf_mixture(config.psf)
+    psf = None if _is_per_object(config.psf) else config.psf  # one star per object: fit_chunk reads them
+    if psf is not None and "image" in psf:  # a star image, convolved by FFT
+        kw["psf"] = config_psf(psf)  # a PixelPSF, its image already a JAX array
+    elif psf is not None:
+        mix = psf_mixture(psf)
         kw["psf"] = PSFMixture(jnp.asarray(mix.amplitudes), jnp.asarray(mix.covariances),
                                None if mix.offsets is None else jnp.asarray(mix.offsets))
     return kw
@@ -169,7 +168,7 @@ def fit_chunk(source: StampSource, config: CatalogueConfig, start: int, stop: in
 
     cols: dict[str, np.ndarray] = {"row": np.arange(start, stop, dtype=np.int64), "id": chunk.ids}
     # with noise maps, or one star per object, the S/N is the first estimator's fitted model's
-    per_pixel = source.per_pixel_noise or bool(config.psf is not None and config.psf.get("per_object"))
+    per_pixel = source.per_pixel_noise or _is_per_object(config.psf)
     if per_pixel:
         cols["noise_sigma"] = 1.0 / np.sqrt(np.mean(1.0 / sigma.reshape(m, -1) ** 2, axis=1))
     else:
@@ -180,7 +179,7 @@ def fit_chunk(source: StampSource, config: CatalogueConfig, start: int, stop: in
             cols["snr"] = np.asarray(snr_for_noise_sigma(sigma, _reference_setup(config, source.stamp_shape)))
     key = jax.random.PRNGKey(config.seed)
     own_psf = {}
-    if config.psf is not None and config.psf.get("per_object"):
+    if _is_per_object(config.psf):
         own_psf, usable = _objects_stars(source, start, stop, int(config.psf.get("oversample", 1)), finite)
         finite = finite & usable
     for est in config.estimators:

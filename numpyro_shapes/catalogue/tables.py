@@ -17,7 +17,7 @@ import numpy as np
 
 from ..errors import ShapesValueError
 from ..fit import FitStatus
-from .config import _STEM_ORDER, _STEMS, CatalogueConfig, _flat_names
+from .config import _STEM_ORDER, _STEMS, CatalogueConfig, _flat_names, _is_per_object
 
 _UNITS = {"e1": "", "e2": "", "size": "pix", "flux": "image units", "dx": "pix", "dy": "pix"}
 _PARAM_TEXT = {"e1": "ellipticity e1 (distortion; e1 > 0 along x)", "e2": "ellipticity e2 (distortion)",
@@ -32,7 +32,7 @@ def column_descriptions(config: CatalogueConfig, *, per_pixel_noise: bool = Fals
         config: the run's configuration.
         per_pixel_noise: noise maps (``snr`` is then the fitted model's S/N).
     """
-    per_pixel_noise = per_pixel_noise or bool(config.psf is not None and config.psf.get("per_object"))  # no one reference galaxy
+    per_pixel_noise = per_pixel_noise or _is_per_object(config.psf)  # no one reference galaxy
     d = {
         "row": ("", "row of the object in the input (0-based)"),
         "id": ("", "object id: the metadata's id column, else the row"),

@@ -1,4 +1,4 @@
-r"""Model arguments with one value per galaxy: a PSF per object, a size or flux per object.
+r"""Model arguments with one value per galaxy, e.g. a PSF per object.
 
 A survey's PSF differs from object to object (it varies across the focal plane and from
 exposure to exposure), so the model of galaxy $i$ is $\mu_i(\theta) = \mathcal{M}(\theta;
