@@ -101,6 +101,45 @@ def compiler_options() -> tuple[tuple[str, Any], ...]:
     return tuple(sorted(opts.items()))
 
 
+#: Calls of at most this many rows (galaxies) compile the package's programs for them at XLA's
+#: LLVM optimisation level 0 (:func:`opt_level_for`): a fit program compiles in about half the
+#: time of XLA's default level (3) and runs about 3x slower, a fraction of a second for this
+#: many stamps, so a first call is faster. Larger calls (and every chunk of a catalogue, 1024
+#: rows) keep XLA's default, where running dominates. The two levels give the same results to
+#: rounding (XLA compiles without fast-math at both); measured in ``docs/performance.md``.
+SMALL_CALL_ROWS = 128
+
+
+def opt_level_for(n_rows: int) -> int | None:
+    """The XLA optimisation level of the programs a call of ``n_rows`` rows compiles: ``0`` up to
+    :data:`SMALL_CALL_ROWS` (a first call compiles in about half the time), else ``None``
+    (XLA's default, or the level ``XLA_FLAGS`` sets)."""
+    return 0 if int(n_rows) <= SMALL_CALL_ROWS else None
+
+
+def program_options(opt_level: int | None = None) -> tuple[tuple[str, Any], ...]:
+    """:func:`compiler_options` with XLA's LLVM optimisation level ``opt_level`` added (``None``:
+    none added): on a CPU backend that accepts the option, unless ``NUMPYRO_SHAPES_CPU_OPTIONS=0``
+    or :func:`compiler_options` sets a level already."""
+    opts = dict(compiler_options())
+    if opt_level is not None and _level_accepted():
+        opts.setdefault("xla_backend_optimization_level", int(opt_level))
+    return tuple(sorted(opts.items()))
+
+
+@functools.cache
+def _level_accepted() -> bool:
+    """Whether this CPU backend takes ``xla_backend_optimization_level`` per compilation (probed
+    once, as :func:`compiler_options` probes its options; it may accept this one and not those)."""
+    if os.environ.get(_ENV, "1") == "0" or jax.default_backend() != "cpu":
+        return False
+    try:
+        jax.jit(lambda x: x + 1, compiler_options={"xla_backend_optimization_level": 0}).lower(1.0).compile()
+    except Exception:  # noqa: BLE001 - a jaxlib without the option
+        return False
+    return True
+
+
 #: Environment variable naming the folder of JAX's persistent compilation cache that
 #: :func:`enable_compilation_cache` (and so the ``numpyro-shapes`` command line) uses by default;
 #: ``0``, ``off`` or an empty value: no cache.
@@ -255,21 +294,24 @@ def _signature_digest(store_key: str, tree: Any, leaves: list) -> str | None:
     return hashlib.sha256(repr(sig).encode()).hexdigest()[:40]
 
 
-def _stored_program(fun: Callable, store_key: str, tree: Any, leaves: list) -> _StoredProgram | None:
-    """The exported program of ``fun`` at these arguments: this process's, or loaded from the
-    store, or traced and exported now (and written to the store, where there is one). ``None``
-    where it cannot be exported (it then runs as a plain ``jax.jit`` function)."""
+def _stored_program(fun: Callable, store_key: str, tree: Any, leaves: list, options: tuple = ()) -> _StoredProgram | None:
+    """The exported program of ``fun`` at these arguments, compiled with ``options``: this
+    process's, or loaded from the store, or traced and exported now (and written to the store,
+    where there is one). ``None`` where it cannot be exported (it then runs as a plain
+    ``jax.jit`` function). The stored file is the same for every ``options`` (it holds the
+    traced program, not the compiled one)."""
     digest = _signature_digest(store_key, tree, leaves)
     if digest is None:
         return None
-    if digest in _STORED:
-        return _STORED[digest]
+    key = (digest, options)
+    if key in _STORED:
+        return _STORED[key]
     with _STORE_LOCK:
-        if digest in _STORED:
-            return _STORED[digest]
+        if key in _STORED:
+            return _STORED[key]
         folder = _STORE["dir"] if _can_serialise() else None
         path = None if folder is None else folder / f"{digest}.jaxexport"
-        program = _load_program(path) if path is not None and path.exists() else None
+        program = _load_program(path, options) if path is not None and path.exists() else None
         if program is not None:
             _STORE["loaded"].add(digest)
         else:
@@ -278,12 +320,12 @@ def _stored_program(fun: Callable, store_key: str, tree: Any, leaves: list) -> _
             except Exception:  # noqa: BLE001 - not exportable (e.g. a host callback): plain jax.jit
                 program = None
             else:
-                program = _StoredProgram(_compiled_call(exported), out_tree, lapack)
+                program = _StoredProgram(_compiled_call(exported, options), out_tree, lapack)
                 if path is not None and _write_record(path, exported, out_tree, lapack):
                     _STORE["stored"].add(digest)
         if len(_STORED) >= _MAX_STORED:  # the oldest goes (with its compiled executable)
             _STORED.pop(next(iter(_STORED)))
-        _STORED[digest] = program
+        _STORED[key] = program
         return program
 
 
@@ -295,12 +337,12 @@ def _can_serialise() -> bool:
     return importlib.util.find_spec("flatbuffers") is not None
 
 
-def _compiled_call(exported: Any) -> Callable:
-    opts = dict(compiler_options())
+def _compiled_call(exported: Any, options: tuple = ()) -> Callable:
+    opts = dict(options)
     return jax.jit(exported.call, compiler_options=opts) if opts else jax.jit(exported.call)
 
 
-def _load_program(path: Path) -> _StoredProgram | None:
+def _load_program(path: Path, options: tuple = ()) -> _StoredProgram | None:
     """A stored program read back (``None`` for an unreadable file, which is then written anew)."""
     from jax import export
 
@@ -309,7 +351,7 @@ def _load_program(path: Path) -> _StoredProgram | None:
         exported = export.deserialize(bytearray(record["exported"]))
     except Exception:  # noqa: BLE001 - a truncated or foreign file
         return None
-    return _StoredProgram(_compiled_call(exported), record["out_tree"], bool(record["lapack"]))
+    return _StoredProgram(_compiled_call(exported, options), record["out_tree"], bool(record["lapack"]))
 
 
 class _RecordUnpickler(pickle.Unpickler):
@@ -510,7 +552,7 @@ def serialise_lapack(fun: Callable, seen: list | None = None) -> Callable:
 
 
 def jit(fun: Callable | None = None, *, inline_when_traced: bool = False, store_key: str | None = None,
-        **jit_kwargs: Any) -> Callable:
+        opt_level: int | None = None, **jit_kwargs: Any) -> Callable:
     """``jax.jit(fun, **jit_kwargs)`` compiled with :func:`compiler_options`.
 
     Usable as ``jit(f)``, ``jit(f, static_argnames=...)`` or as a decorator
@@ -526,9 +568,12 @@ def jit(fun: Callable | None = None, *, inline_when_traced: bool = False, store_
     ``store_key``: a string that, with the arguments' abstract signature, names the program
     in the store of :func:`enable_compilation_cache` (module docstring): it must determine
     everything ``fun`` closes over. ``None``: never stored. Not with ``jit_kwargs``.
+
+    ``opt_level``: XLA's LLVM optimisation level for this program (:func:`program_options`;
+    e.g. :func:`opt_level_for` a call's row count), ``None`` for XLA's default.
     """
     if fun is None:
-        return lambda f: jit(f, inline_when_traced=inline_when_traced, store_key=store_key, **jit_kwargs)
+        return lambda f: jit(f, inline_when_traced=inline_when_traced, store_key=store_key, opt_level=opt_level, **jit_kwargs)
     if store_key is not None and jit_kwargs:
         raise TypeError("jit: store_key takes no jax.jit keyword arguments")
     plain = jax.jit(fun, **jit_kwargs)  # nested calls: traced into the outer program
@@ -542,13 +587,13 @@ def jit(fun: Callable | None = None, *, inline_when_traced: bool = False, store_
             return fun(*args, **kwargs) if inline_when_traced else plain(*args, **kwargs)
         if store_key is not None:
             leaves, tree = jax.tree_util.tree_flatten(_canonical((args, kwargs)))
-            program = _stored_program(fun, store_key, tree, leaves)
+            program = _stored_program(fun, store_key, tree, leaves, program_options(opt_level))
             if program is not None:
                 return _run_stored(program, leaves)
         if not state:
             with _LOCK:
                 if not state:
-                    opts = dict(compiler_options())
+                    opts = dict(program_options(opt_level))
                     serial = lapack_serialised()
                     compiled = (jax.jit(serialise_lapack(fun, lapack), **jit_kwargs, compiler_options=opts) if serial
                                 else jax.jit(fun, **jit_kwargs, compiler_options=opts) if opts else plain)

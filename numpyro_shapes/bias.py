@@ -71,7 +71,7 @@ from jax.flatten_util import ravel_pytree
 from numpyro import handlers
 
 from ._autodiff import derivatives, pruned
-from ._xla import jit
+from ._xla import jit, opt_level_for
 from .distributions import UniformDisk
 from .expansion import SPAN_ORDER, expected_mode_series, n_distinct_multi_indices
 from .errors import ShapesValueError, check_integer, check_positive, require_x64
@@ -841,16 +841,20 @@ _TERM_RUNNERS: dict = {}
 _MAX_TERM_RUNNERS = 32
 
 
-def _terms_runner(spec, order: int):
+def _terms_runner(spec, order: int, opt_level: int | None = None):
     """A jitted, vmapped bias-term evaluator for ``spec``'s model, cached like the fit runners
     (on the model and the values of its arguments), so repeated ``correct`` calls on catalogues
     of the same model reuse one compilation. Per-galaxy arguments
     (:func:`~numpyro_shapes.fit.per_galaxy.per_galaxy`) are row arguments after ``sigma``:
-    ``run(flat, sigma, *per_rows)``, each row's terms with its own values."""
+    ``run(flat, sigma, *per_rows)``, each row's terms with its own values. ``opt_level``: XLA's
+    optimisation level of the program (``numpyro_shapes._xla.opt_level_for`` the call's row
+    count; ``None``: XLA's default)."""
     shared, _ = split_per_galaxy(spec.model_kwargs)
     _, per_tree = per_galaxy_leaves(spec.model_kwargs)
     traced, static = _split_distributions(shared)
     key = (_Ref(spec.model), _freeze(static), tuple(sorted(traced)), spec.names, spec.shapes, int(order), str(per_tree), spec.stamp)
+    if opt_level is not None:
+        key = key + (("opt_level", int(opt_level)),)
     if key not in _TERM_RUNNERS:
         template = {n: jnp.zeros(s) for n, s in zip(spec.names, spec.shapes)}
         _, unravel = ravel_pytree(template)
@@ -862,7 +866,7 @@ def _terms_runner(spec, order: int):
         def batched(flat, sigma, dists, *per_rows):
             return jax.vmap(terms, in_axes=(0, 0, None) + (0,) * len(per_rows))(flat, sigma, dists, *per_rows)
 
-        fn = jit(batched, store_key=_stable_key(("bias_terms",) + key))
+        fn = jit(batched, store_key=_stable_key(("bias_terms",) + key), opt_level=opt_level)
         if len(_TERM_RUNNERS) >= _MAX_TERM_RUNNERS:
             _TERM_RUNNERS.pop(next(iter(_TERM_RUNNERS)))
         _TERM_RUNNERS[key] = (spec.model, fn)  # holding the model keeps its id unique
@@ -904,7 +908,7 @@ def _batched_terms(spec, flat: jax.Array, sigma: jax.Array, order: int, batch_si
     kwargs = spec.model_kwargs if rows is None else take_kwargs(spec.model_kwargs, rows)
     check_per_galaxy(kwargs, flat.shape[0])
     per_rows, _ = per_galaxy_leaves(kwargs)
-    return map_chunks(_terms_runner(spec, order), (flat, jnp.asarray(sigma), *per_rows), batch_size)
+    return map_chunks(_terms_runner(spec, order, opt_level_for(flat.shape[0])), (flat, jnp.asarray(sigma), *per_rows), batch_size)
 
 
 def _noise_map(sigma: jax.Array, stamp: tuple[int, int] | None) -> jax.Array:

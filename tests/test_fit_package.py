@@ -211,3 +211,68 @@ def test_identity_keys_hold_their_objects():
     # values still key by value: equal arrays and priors share one fingerprint
     assert fit_mod._freeze(np.arange(3.0)) == fit_mod._freeze(np.arange(3.0))
     assert fit_mod._freeze(dist.Normal(0.0, 1.0)) == fit_mod._freeze(dist.Normal(0.0, 1.0))
+
+
+def test_small_calls_compile_at_level_0_and_large_calls_at_xlas_default():
+    """A call of at most ``SMALL_CALL_ROWS`` galaxies compiles its fit programs at XLA's LLVM
+    level 0 (``opt_level`` in the runner's key and in the program's options), a larger call with
+    XLA's default (no level of its own); each galaxy's mode is the same in both (this run
+    compiles everything at ``TEST_OPT_LEVEL``; ``test_both_levels_give_the_same_fits`` compares
+    the two levels themselves)."""
+    from numpyro_shapes import _xla
+
+    assert _xla.opt_level_for(_xla.SMALL_CALL_ROWS) == 0 and _xla.opt_level_for(_xla.SMALL_CALL_ROWS + 1) is None
+    base = dict(_xla.compiler_options())
+    assert dict(_xla.program_options(None)) == base
+    assert dict(_xla.program_options(0)) == {**base, "xla_backend_optimization_level": 0}  # CPU: this run's backend
+    model = _lognormal_model(0.5)
+    images = np.zeros((_xla.SMALL_CALL_ROWS + 1, 3, 3))
+    small = fit_mod.fit_map(model, images[:4], noise_sigma=1.0, method="fast")
+    assert _levels(model) == {0}
+    large = fit_mod.fit_map(model, images, noise_sigma=1.0, method="fast")
+    assert _levels(model) == {0, None}
+    np.testing.assert_allclose(large.flat[:4], small.flat, rtol=1e-13)
+
+
+def _levels(model) -> set:
+    """The ``opt_level`` entries of ``model``'s runner keys (``None``: a key without one)."""
+    last = [k[-1] for k in fit_mod._RUNNERS if k[0].obj is model]
+    return {v[1] if isinstance(v, tuple) and v[:1] == ("opt_level",) else None for v in last}
+
+
+BOTH_LEVELS = """
+import jax, numpy as np
+jax.config.update("jax_enable_x64", True)
+import jax.numpy as jnp
+import numpyro_shapes as ns
+from numpyro_shapes import _xla
+n = _xla.SMALL_CALL_ROWS + 32
+e = ns.sims.population(jax.random.PRNGKey(3), n, 0.3)
+st = ns.sims.noisy_stamps(jax.random.PRNGKey(4), e, snr=15.0)
+flux = float(ns.render.flux_from_peak(jnp.array([0.3, 0.0]), 1.2, 1.0))
+kw = dict(noise_sigma=st.noise_sigma, flux=flux, prior=ns.EllipticityPrior(0.3))
+large = ns.fit_map(ns.galaxy_model, st.image, **kw)            # XLA's default level
+small = ns.fit_map(ns.galaxy_model, st.image[:16], **kw)       # level 0
+cl, cs = ns.bias.correct(large, order=2), ns.bias.correct(small, order=2)
+same = np.asarray(large.status)[:16] == np.asarray(small.status)
+print("ok" if same.all() else "status", float(np.max(np.abs(np.asarray(large.flat)[:16] - np.asarray(small.flat)))),
+      float(np.max(np.abs(np.asarray(large.hessian)[:16] - np.asarray(small.hessian)) / np.max(np.abs(np.asarray(small.hessian))))),
+      float(np.nanmax(np.abs(np.asarray(cl.estimate)[:16] - np.asarray(cs.estimate)))))
+"""
+
+
+@pytest.mark.slow
+def test_both_levels_give_the_same_fits():
+    """In a process with XLA's defaults (no ``XLA_FLAGS``): the fits and order-2 corrections of
+    16 galaxies in a small call (level 0) equal, to rounding, theirs inside a call of 160 (XLA's
+    default level 3): XLA compiles without fast-math at both levels."""
+    import os
+    import subprocess
+    import sys
+
+    env = {k: v for k, v in os.environ.items() if k != "XLA_FLAGS"}
+    out = subprocess.run([sys.executable, "-c", BOTH_LEVELS], capture_output=True, text=True, timeout=600, env=env)
+    assert out.returncode == 0, out.stderr[-3000:]
+    verdict, d_flat, d_hess, d_est = out.stdout.split()
+    assert verdict == "ok"
+    assert float(d_flat) < 1e-12 and float(d_hess) < 1e-12 and float(d_est) < 1e-12

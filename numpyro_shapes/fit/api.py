@@ -12,6 +12,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from .._xla import opt_level_for
 from ..errors import ShapesShapeError, ShapesValueError, check_image, check_integer, check_noise_sigma, require_x64
 from ..inputs import as_stamps
 from .contract import canonical_model
@@ -322,6 +323,7 @@ def _fit_map(at_mode, model, images, noise_sigma, model_kwargs, opts: FitOptions
     if not (isinstance(batch_size, str) and batch_size == "auto"):
         check_integer("batch_size", batch_size, minimum=1, note="or 'auto'")
     key = jax.random.PRNGKey(0) if opts.key is None else opts.key
+    level = opt_level_for(n)  # a small call compiles its programs fast (numpyro_shapes._xla.SMALL_CALL_ROWS)
 
     # The first stamp, taken on the host: an eager ``images[0]`` compiles a slice for every new n.
     image0 = jax.device_put(np.asarray(images)[0])
@@ -384,14 +386,14 @@ def _fit_map(at_mode, model, images, noise_sigma, model_kwargs, opts: FitOptions
             imgs, sub = (host_images[rows], host_sig[rows] if per_gal else sig) if refit else (images, sig)
             bs = refit_bs if refit else int(batch_size)
             kw = take_kwargs(model_kwargs, rows) if refit else model_kwargs
-            got = _run_chunks(_runner(model, kw, settings_k, per_gal), imgs, sub, per_gal, bs, exact=refit, rows=(no_starts[rows],))
+            got = _run_chunks(_runner(model, kw, settings_k, per_gal, level), imgs, sub, per_gal, bs, exact=refit, rows=(no_starts[rows],))
             out = got if out is None else _set_rows(out, rows, got)
             rows = rows[np.asarray(got.fit.status) != FitStatus.CONVERGED]
             if not rows.size:
                 break
         if screen is not None:
             out, unresolved = _resolve_rivals(out, spec, fast, screen_gap, host_images, host_sig if per_gal else sig, per_gal,
-                                              model, model_kwargs, refit_bs)
+                                              model, model_kwargs, refit_bs, level)
             rows = np.union1d(rows, unresolved)
         out, extra = out.fit, out.at_mode
         fast_rows = np.ones(n, bool)
@@ -399,15 +401,15 @@ def _fit_map(at_mode, model, images, noise_sigma, model_kwargs, opts: FitOptions
         if opts.fallback and redo.size:
             sub = host_sig[redo] if per_gal else sig
             bs = min(int(batch_size), _FALLBACK_CHUNK)  # fixed length: one compilation for any count
-            again = _run_chunks(_runner(model, take_kwargs(model_kwargs, redo), robust, per_gal), host_images[redo], sub, per_gal, bs,
+            again = _run_chunks(_runner(model, take_kwargs(model_kwargs, redo), robust, per_gal, level), host_images[redo], sub, per_gal, bs,
                                 exact=True)
             out = _set_rows(out, redo, again)
             fast_rows[redo] = False
             if screen is not None:  # the robust path's modes get the same screen
                 out, extra, fast_rows = _screen_fallback(out, extra, again, redo, fast_rows, spec, fast, screen_gap, host_images,
-                                                         host_sig if per_gal else sig, per_gal, model, model_kwargs, refit_bs)
+                                                         host_sig if per_gal else sig, per_gal, model, model_kwargs, refit_bs, level)
     else:
-        out = _run_chunks(_runner(model, model_kwargs, robust, per_gal), images, sig, per_gal, int(batch_size))
+        out = _run_chunks(_runner(model, model_kwargs, robust, per_gal, level), images, sig, per_gal, int(batch_size))
         extra, fast_rows = None, np.zeros(n, bool)
     out = _flag_low_information(out, spec)
     out = jax.tree_util.tree_map(jax.device_put, out)
@@ -439,7 +441,7 @@ def _rival_settings(fast: FastSettings) -> FastSettings:
 
 
 def _screen_fallback(out, extra, again, redo, fast_rows, spec, fast: FastSettings, screen_gap, images, sig, per_gal, model,
-                     model_kwargs, batch_size):
+                     model_kwargs, batch_size, opt_level: int | None = None):
     """The global-mode screen of the robust fallback's converged modes: a fast pass started at
     each (it stays at that mode and screens it), then :func:`_resolve_rivals`. Rows whose pass
     converged (or came out ``MULTIMODAL``) take its result: the same mode or a higher one, now
@@ -451,9 +453,9 @@ def _screen_fallback(out, extra, again, redo, fast_rows, spec, fast: FastSetting
     if not rows.size:
         return out, extra, fast_rows
     sub = sig[rows] if per_gal else sig
-    got = _fit_from(np.asarray(out.flat)[rows], rows, fast, images, sig, per_gal, model, model_kwargs, batch_size)
+    got = _fit_from(np.asarray(out.flat)[rows], rows, fast, images, sig, per_gal, model, model_kwargs, batch_size, opt_level)
     got, unresolved = _resolve_rivals(got, spec, fast, screen_gap, images[rows], sub, per_gal, model, take_kwargs(model_kwargs, rows),
-                                      batch_size)
+                                      batch_size, opt_level)
     status = np.asarray(got.fit.status)
     keep = (status == FitStatus.CONVERGED) | (status == FitStatus.MULTIMODAL)
     take = jax.tree_util.tree_map(lambda a: np.asarray(a)[keep], got)
@@ -466,33 +468,34 @@ def _screen_fallback(out, extra, again, redo, fast_rows, spec, fast: FastSetting
 
 
 def _fit_from(starts: np.ndarray, rows: np.ndarray, fast: FastSettings, images: np.ndarray, sig, per_gal: bool,
-              model: Callable, model_kwargs: dict, batch_size: int) -> FastFit:
+              model: Callable, model_kwargs: dict, batch_size: int, opt_level: int | None = None) -> FastFit:
     """Fast fits of ``images[rows]`` started at ``starts`` (``(len(rows), k)``, the model's
     parameters, flat) with the screen's second-fit settings (:func:`_rival_settings`), in
     fixed-length chunks: one compilation for any count of rows."""
     sub = sig[rows] if per_gal else sig
-    return _run_chunks(_runner(model, take_kwargs(model_kwargs, rows), _rival_settings(fast), per_gal), images[rows], sub, per_gal,
+    return _run_chunks(_runner(model, take_kwargs(model_kwargs, rows), _rival_settings(fast), per_gal, opt_level), images[rows], sub, per_gal,
                        batch_size, exact=True, rows=(starts,))
 
 
 def _resolve_rivals(out: FastFit, spec, fast: FastSettings, screen_gap: float, images: np.ndarray, sig, per_gal: bool,
-                    model: Callable, model_kwargs: dict, batch_size: int) -> tuple[FastFit, np.ndarray]:
+                    model: Callable, model_kwargs: dict, batch_size: int, opt_level: int | None = None) -> tuple[FastFit, np.ndarray]:
     r"""The screen's second fits: from the grid's rival (:func:`_resolve_rival`), then from the
     mode's 90° rotation $-\hat e$ where its objective is within
     :data:`~numpyro_shapes.fit.screen.SCREEN_ROTATED_NEAR` of the mode's (and ``screen_gap``).
 
     Returns:
         ``(out, unresolved)``: as :func:`_resolve_rival`, the rows of both passes."""
-    out, first = _resolve_rival(out, spec, fast, screen_gap, images, sig, per_gal, model, model_kwargs, batch_size)
+    out, first = _resolve_rival(out, spec, fast, screen_gap, images, sig, per_gal, model, model_kwargs, batch_size, opt_level=opt_level)
     if out.rotated_gap is None:
         return out, first
     out, second = _resolve_rival(out, spec, fast, min(screen_gap, SCREEN_ROTATED_NEAR), images, sig, per_gal, model,
-                                 model_kwargs, batch_size, which="rotated")
+                                 model_kwargs, batch_size, which="rotated", opt_level=opt_level)
     return out, np.union1d(first, second)
 
 
 def _resolve_rival(out: FastFit, spec, fast: FastSettings, screen_gap: float, images: np.ndarray, sig, per_gal: bool,
-                   model: Callable, model_kwargs: dict, batch_size: int, which: str = "rival") -> tuple[FastFit, np.ndarray]:
+                   model: Callable, model_kwargs: dict, batch_size: int, which: str = "rival",
+                   opt_level: int | None = None) -> tuple[FastFit, np.ndarray]:
     """One round of the screen's second fits, and the pick between the two modes.
 
     Every converged row whose gap (``which``: ``"rival"``, the grid's rival basin, or
@@ -513,13 +516,13 @@ def _resolve_rival(out: FastFit, spec, fast: FastSettings, screen_gap: float, im
     cand = np.flatnonzero((status == FitStatus.CONVERGED) & (np.asarray(gaps) < screen_gap))
     if not cand.size:
         return out, cand
-    got = _fit_from(np.asarray(starts)[cand], cand, fast, images, sig, per_gal, model, model_kwargs, batch_size)
+    got = _fit_from(np.asarray(starts)[cand], cand, fast, images, sig, per_gal, model, model_kwargs, batch_size, opt_level)
     lp1 = np.asarray(out.fit.log_density)[cand]
     tie_tol = 1e-9 * np.maximum(1.0, np.abs(lp1))
     # a second fit not yet converged goes on once from its end point
     more = np.flatnonzero(np.asarray(got.fit.status) != FitStatus.CONVERGED)
     if more.size:
-        on = _fit_from(np.asarray(got.fit.flat)[more], cand[more], fast, images, sig, per_gal, model, model_kwargs, batch_size)
+        on = _fit_from(np.asarray(got.fit.flat)[more], cand[more], fast, images, sig, per_gal, model, model_kwargs, batch_size, opt_level)
         got = _set_rows(got, more, on)
     lp2 = np.asarray(got.fit.log_density)
     status2 = np.asarray(got.fit.status)

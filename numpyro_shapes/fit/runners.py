@@ -151,7 +151,8 @@ _RUNNERS: dict = {}
 _MAX_RUNNERS = 32
 
 
-def _runner(model: Callable, kwargs: dict, settings: RobustSettings | FastSettings, per_gal: bool) -> Runner:
+def _runner(model: Callable, kwargs: dict, settings: RobustSettings | FastSettings, per_gal: bool,
+            opt_level: int | None = None) -> Runner:
     """A jitted, vmapped fit of a chunk, ``run(images, sig[, x_start])``, compiled once per model, static
     arguments and settings (cached on their values); Distribution arguments are traced. The
     settings' type picks the path: :class:`RobustSettings` or :class:`FastSettings`. A fast
@@ -159,7 +160,9 @@ def _runner(model: Callable, kwargs: dict, settings: RobustSettings | FastSettin
     of the key (:func:`~numpyro_shapes.fit.fast.split_plan`): the passes of a call share it.
     :class:`~numpyro_shapes.fit.per_galaxy.PerGalaxy` arguments (one value per galaxy; ``kwargs``
     must then be the arguments of exactly the images the runner is given) are row arguments of
-    the program (:attr:`Runner.per_rows`), batched with the images; their structure is in the key."""
+    the program (:attr:`Runner.per_rows`), batched with the images; their structure is in the key.
+    ``opt_level``: XLA's optimisation level of the program (``numpyro_shapes._xla.opt_level_for``
+    the call's row count; ``None``: XLA's default), in the key where it is given."""
     shared, _ = split_per_galaxy(kwargs)
     rows, per_tree = per_galaxy_leaves(kwargs)
     traced, static = _split_distributions(shared)
@@ -170,6 +173,8 @@ def _runner(model: Callable, kwargs: dict, settings: RobustSettings | FastSettin
     key = (_Ref(model), _freeze(static), tuple(sorted(traced)), _freeze(settings), per_gal, method) + ((first_exact,) if plan is not None else ())
     if rows:  # per-galaxy arguments: their names and structure (their values are row arguments)
         key = key + (("per_galaxy", str(per_tree)),)
+    if opt_level is not None:
+        key = key + (("opt_level", int(opt_level)),)
     if key not in _RUNNERS:
         if method == "robust":
 
@@ -190,7 +195,7 @@ def _runner(model: Callable, kwargs: dict, settings: RobustSettings | FastSettin
             old = next(iter(_RUNNERS))
             _RUNNERS.pop(old)
             _WARM.difference_update({w for w in _WARM if w[0] == old})  # a new jit object traces again
-        _RUNNERS[key] = jit(robust_fit if method == "robust" else fast_fit, store_key=_stable_key(key))
+        _RUNNERS[key] = jit(robust_fit if method == "robust" else fast_fit, store_key=_stable_key(key), opt_level=opt_level)
     return Runner(key, _RUNNERS[key], traced, plan, rows)
 
 
