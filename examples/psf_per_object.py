@@ -11,6 +11,12 @@ fits:
   ``psf_model="pixel"`` (``docs/survey.md``, "Input"); from the shell,
   ``numpyro-shapes fit stamps.npz shapes.parquet --profile exp --size 1.5 --flux 2 --psf-model pixel``.
 
+And a third, analytic one: the catalogue runner with ``psf_model="mixture"`` (the default)
+fits a 3-Gaussian mixture to each object's star and renders each galaxy through its own
+mixture (``docs/survey.md``, "One PSF per object"); its modes agree with the pixel route's to a
+small fraction of their errors, and its ``psf_residual`` column says how well each star was
+followed.
+
 Run: python examples/psf_per_object.py [n_galaxies]
 """
 
@@ -73,7 +79,14 @@ def main(n: int = 8, snr: float = 40.0, workdir: str | None = None, seed: int = 
     table = catalogue.read_table(work / "shapes.parquet")
     e_cat = np.stack([table.column("mle_e1").to_numpy(), table.column("mle_e2").to_numpy()], axis=1)
     print(f"catalogue runner, one star per object: max |e_catalogue - e_fit_map| = {np.max(np.abs(e_cat - np.asarray(fit.params['e']))):.1e}")
-    return {"e_true": e, "fit": fit, "corrected": cor, "table": table, "e_catalogue": e_cat, "stars": stars}
+    catalogue.run_catalogue(work / "stamps.npz", work / "shapes_mixture.parquet", estimators="mle", psf_model="mixture",
+                            psf_components=3, overwrite=True, progress=False, **kw)
+    mixture = catalogue.read_table(work / "shapes_mixture.parquet")
+    e_mix = np.stack([mixture.column("mle_e1").to_numpy(), mixture.column("mle_e2").to_numpy()], axis=1)
+    print(f"catalogue runner, a mixture fitted to each star: max |e_mixture - e_pixels| = {np.max(np.abs(e_mix - e_cat)):.1e}, "
+          f"largest star residual {np.nanmax(mixture.column('psf_residual').to_numpy()):.1e}")
+    return {"e_true": e, "fit": fit, "corrected": cor, "table": table, "e_catalogue": e_cat, "stars": stars,
+            "mixture_table": mixture, "e_mixture": e_mix}
 
 
 if __name__ == "__main__":

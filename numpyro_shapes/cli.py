@@ -73,7 +73,7 @@ def build_parser() -> argparse.ArgumentParser:
     fp.add_argument("--sersic-n", type=float, default=None, help="Sersic index of --profile sersic")
     fp.add_argument("--psf-sigma", type=float, default=None,
                     help="Gaussian PSF width in pixels (default: the input's PSF image, fitted, if it has one; else none)")
-    fp.add_argument("--psf-components", type=int, default=None, help="Gaussians fitted to the input's PSF image (default 3)")
+    fp.add_argument("--psf-components", type=int, default=None, help="Gaussians fitted to the input's PSF image, or to each object's star (default 3)")
     fp.add_argument("--psf-model", choices=("mixture", "pixel"), default="mixture",
                     help="the input's PSF image as a fitted Gaussian mixture (default) or as its own pixels, "
                          "convolved by FFT (for PSFs with rings)")

@@ -436,8 +436,12 @@ def test_one_star_per_object(tmp_path):
     """An input with one PSF image per object, ``psf`` of shape (n, py, px): with
     ``psf_model="pixel"`` each object is fitted through its own star (fit_map with
     ``psf=per_galaxy(stars)``, row for row), a star that is not usable (NaN) flags only its
-    object, and the mixture (one fit per star) is refused by name, as is a star count that is
-    not the object count."""
+    object, and a star count that is not the object count is refused by name. With
+    ``psf_model="mixture"`` (the default) each star is fitted by a mixture
+    (``chunk._objects_mixtures``: here one Gaussian, which the stars are) and each object is
+    fitted through its own, row for row the fit_map through those mixtures; the mixtures are the
+    stars' own Gaussians, their residuals are a column, and the NaN star again flags only its
+    object."""
     import pyarrow.parquet as pq
 
     from numpyro_shapes import fit_map, galaxy_model, per_galaxy
@@ -472,8 +476,30 @@ def test_one_star_per_object(tmp_path):
                         profile="exp", size=1.5, flux=2.0)
     np.testing.assert_allclose(e_fit[ok], np.asarray(direct.params["e"]), rtol=0, atol=1e-9)
     np.testing.assert_allclose(t.column("snr").to_numpy()[ok], np.asarray(direct.s2n), rtol=1e-9)
-    with pytest.raises(ShapesValueError, match="one PSF image per object .* psf_model='pixel'"):
-        cat.run_catalogue(tmp_path / "stamps.npz", tmp_path / "m.parquet", **kw)
+    # the mixture route: one Gaussian fitted to each star
+    cat.run_catalogue(tmp_path / "stamps.npz", tmp_path / "m.parquet", psf_components=1, keep_parts=True, **kw)
+    manifest = json.loads((tmp_path / "m.parquet.parts" / "manifest.json").read_text())
+    assert manifest["config"]["psf"] == {"per_object": True, "oversample": 1, "model": "mixture", "components": 1}
+    m = pq.read_table(tmp_path / "m.parquet")
+    assert m.column_names[:5] == ["row", "id", "snr", "noise_sigma", "psf_residual"]
+    names = list(m.column("mle_status_name").to_numpy(zero_copy_only=False))
+    assert names[3] == "NON_FINITE" and [n for i, n in enumerate(names) if i != 3] == ["CONVERGED"] * 4
+    res = m.column("psf_residual").to_numpy()
+    assert np.isnan(res[3]) and np.all(res[ok] < 1e-6)
+    from numpyro_shapes.catalogue import chunk as chunk_mod
+
+    config = cat.make_config(estimators="mle", profile="exp", size=1.5, flux=2.0,
+                             psf={"per_object": True, "oversample": 1, "model": "mixture", "components": 1})
+    own, usable, _ = chunk_mod._objects_mixtures(config, stars[ok], np.ones(4, bool))
+    assert usable.all() and isinstance(own["quad_order"], int)
+    np.testing.assert_allclose(np.asarray(own["psf"].value.covariances)[:, 0], np.stack(covs)[ok], rtol=1e-6, atol=1e-8)
+    direct = fit_map(galaxy_model, images[ok], noise_sigma=sigma[ok], profile="exp", size=1.5, flux=2.0, **own)
+    e_mix = np.stack([m.column("mle_e1").to_numpy(), m.column("mle_e2").to_numpy()], axis=1)
+    np.testing.assert_allclose(e_mix[ok], np.asarray(direct.params["e"]), rtol=0, atol=1e-9)
+    # the same stars as pixels (by FFT, as the stamps were drawn) or as analytic mixtures: the
+    # two renders differ slightly, and the modes by a small fraction of their standard error
+    sd = np.stack([m.column("mle_e1_err").to_numpy(), m.column("mle_e2_err").to_numpy()], axis=1)
+    assert np.all(np.abs(e_mix[ok] - e_fit[ok]) < 0.2 * sd[ok])
     np.savez(tmp_path / "short.npz", images=images, noise_sigma=sigma, psf=stars[:3])
     with pytest.raises(ShapesShapeError, match=r"one PSF image per object needs shape \(5, py, px\)"):
         cat.read_stamps(tmp_path / "short.npz")

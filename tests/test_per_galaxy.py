@@ -101,7 +101,10 @@ def test_bad_per_galaxy_arguments_are_typed_errors(survey):
 
 def test_example_runs(tmp_path):
     """examples/psf_per_object.py at tiny size: a PSF that varies across the field, fitted through
-    each galaxy's own star by fit_map and by the catalogue runner, with the same modes."""
+    each galaxy's own star by fit_map and by the catalogue runner, with the same modes; and by
+    the catalogue runner through a mixture fitted to each star, within a fifth of each mode's
+    standard error of the pixel route (the stars are 3-Gaussian mixtures drawn with the pixel,
+    which the fits follow to their residual limit)."""
     import importlib.util
     import pathlib
 
@@ -116,6 +119,8 @@ def test_example_runs(tmp_path):
     # at S/N 40 every corrected estimate is within 5 of its own Laplace standard deviations of the truth
     sd = np.sqrt(np.diagonal(np.asarray(out["fit"].e_cov()), axis1=1, axis2=2))
     assert np.all(np.abs(np.asarray(out["corrected"].estimate) - out["e_true"]) < 5 * sd)
+    assert np.all(np.abs(out["e_mixture"] - out["e_catalogue"]) < 0.2 * sd)
+    assert np.all(out["mixture_table"].column("psf_residual").to_numpy() < 1e-3)
 
 
 def _sample_each_alone(images, stars, method, **kw):

@@ -21,7 +21,8 @@ import numpy as np
 from .._xla import jit
 from ..errors import require_x64
 from ..fit import FitStatus
-from .config import _STATUS_WIDTH, _STEM_ORDER, _STEMS, CatalogueConfig, _config_json, _flat_names, _is_per_object, config_psf, psf_mixture
+from .config import (_STATUS_WIDTH, _STEM_ORDER, _STEMS, CatalogueConfig, _config_json, _flat_names, _is_per_object, _per_object_mixture,
+                     config_psf, psf_mixture)
 from .sources import StampSource
 
 #: Fixed ``galaxy_model`` arguments by (configuration, estimator), built once per process.
@@ -179,7 +180,10 @@ def fit_chunk(source: StampSource, config: CatalogueConfig, start: int, stop: in
             cols["snr"] = np.asarray(snr_for_noise_sigma(sigma, _reference_setup(config, source.stamp_shape)))
     key = jax.random.PRNGKey(config.seed)
     own_psf = {}
-    if _is_per_object(config.psf):
+    if _per_object_mixture(config.psf):
+        own_psf, usable, cols["psf_residual"] = _objects_mixtures(config, source.read_psf(start, stop), finite)
+        finite = finite & usable
+    elif _is_per_object(config.psf):
         own_psf, usable = _objects_stars(source, start, stop, int(config.psf.get("oversample", 1)), finite)
         finite = finite & usable
     for est in config.estimators:
@@ -234,7 +238,7 @@ def fit_chunk(source: StampSource, config: CatalogueConfig, start: int, stop: in
         cols[f"{p}_snr_model"] = snr_m
     if per_pixel:  # S/N of the first estimator's fitted model over the noise (maps)
         cols["snr"] = cols[f"{config.estimators[0]}_snr_model"]
-    order = ["row", "id", "snr", "noise_sigma"]
+    order = ["row", "id", "snr", "noise_sigma"] + (["psf_residual"] if "psf_residual" in cols else [])
     out = {k: cols[k] for k in order}
     out.update({k: v for k, v in cols.items() if k not in order})
     for c in source.meta_columns:
@@ -263,6 +267,70 @@ def _objects_stars(source: StampSource, start: int, stop: int, oversample: int, 
     elif not good.any():  # nothing is fitted in this chunk
         stars, total = np.ones_like(stars), np.full(m, float(stars[0].size))
     return {"psf": per_galaxy(PixelPSF(jnp.asarray(stars / total[:, None, None]), int(oversample)))}, usable
+
+
+def _objects_mixtures(config: CatalogueConfig, stars: np.ndarray, finite: np.ndarray) -> tuple[dict, np.ndarray, np.ndarray]:
+    r"""``({"psf": per_galaxy(PSFMixture), "quad_order": q}, usable, residual)``: a Gaussian
+    mixture fitted to each star of the chunk (:func:`~numpyro_shapes.psf.fit_psf_image`, the
+    configuration's ``components``, the star's pixel ``1 / oversample`` of the stamps'), one
+    quadrature order for every object and component, and each fit's residual (NaN where there
+    is no fit).
+
+    A row is usable where its star is finite with positive flux and its fit ran (a fit that
+    raises leaves only its own object unfitted, status ``NON_FINITE``); its slot in the compiled
+    batch takes another row's mixture, so no other row changes. The mixture fits of poor stars
+    are not flagged (a mixture that does not follow a PSF's rings is still the best mixture):
+    the ``psf_residual`` column says how well each star was followed, and one
+    :class:`~numpyro_shapes.errors.PSFFitWarning` per chunk counts the fits above the limit.
+
+    The order $q = \max_{i,j} q_{ij}$ over objects $i$ and galaxy-by-PSF components $j$ of
+    ``galaxy_model``'s own orders for each object's mixture (``models._default_quad_order``):
+    a traced per-object PSF has no concrete value from which the model could choose them, and one
+    order for the chunk keeps its programs few (chunks whose narrowest PSF needs the same order
+    share one compilation)."""
+    import warnings
+
+    import jax.numpy as jnp
+
+    from ..errors import PSFFitWarning, ShapesShapeError, ShapesValueError
+    from ..fit import per_galaxy
+    from ..models import _default_quad_order, _profile_mixture
+    from ..profiles import PSFMixture
+    from ..psf import DEFAULT_PSF_COMPONENTS, PSF_RESIDUAL_LIMIT, fit_psf_image
+
+    m = stars.shape[0]
+    comps = config.psf.get("components") or DEFAULT_PSF_COMPONENTS
+    scale = 1.0 / int(config.psf.get("oversample", 1))
+    total = np.sum(np.where(np.isfinite(stars), stars, 0.0).reshape(m, -1), axis=1)
+    usable = np.all(np.isfinite(stars.reshape(m, -1)), axis=1) & (total > 0)
+    residual = np.full(m, np.nan)
+    fits: dict[int, PSFMixture] = {}
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", PSFFitWarning)  # counted below, once for the chunk
+        for i in np.flatnonzero(usable & finite):
+            try:
+                got = fit_psf_image(stars[i], n_components=int(comps), pixel_scale=scale)
+            except (ShapesValueError, ShapesShapeError):
+                usable[i] = False
+                continue
+            fits[int(i)], residual[i] = got.psf, float(got.residual)
+    poor = int(np.sum(residual > PSF_RESIDUAL_LIMIT))
+    if poor:
+        warnings.warn(f"{poor} of {m} stars: the PSF mixture's residual is above {PSF_RESIDUAL_LIMIT:g} (column psf_residual)",
+                      PSFFitWarning, stacklevel=2)
+    if not fits:  # nothing is fitted in this chunk: any mixture of the right structure fills the batch
+        from ..psf import moffat_psf
+
+        fits[0] = moffat_psf(3.5, 2.0, n_components=int(comps))
+    first = fits[next(iter(fits))]
+    rows = [fits.get(i, first) for i in range(m)]
+    offsets = None if any(r.offsets is None for r in rows) else jnp.asarray(np.stack([np.asarray(r.offsets) for r in rows]))
+    psf = PSFMixture(jnp.asarray(np.stack([np.asarray(r.amplitudes) for r in rows])),
+                     jnp.asarray(np.stack([np.asarray(r.covariances) for r in rows])), offsets)
+    size = _model_kwargs(config, config.estimators[0])["size"]
+    mixture = _profile_mixture(config.profile, config.sersic_n)
+    q = max(int(np.max(_default_quad_order(size, None, 1.0, mixture, fits[i]))) for i in fits)
+    return {"psf": per_galaxy(psf), "quad_order": q}, usable, residual
 
 
 def _meta_name(c: str, existing) -> str:

@@ -162,9 +162,16 @@ def make_config(
 
 
 def _is_per_object(psf: Any) -> bool:
-    """The configuration's marker of one star per object, ``{"per_object": True, "oversample": q}``:
-    the stars are the input's, read with each chunk's stamps."""
+    """The configuration's marker of one star per object, ``{"per_object": True, "oversample": q}``
+    (each star's pixels by FFT), with ``"model": "mixture"`` and ``"components": L`` (or ``None``)
+    for a Gaussian mixture fitted to each star: the stars are the input's, read with each
+    chunk's stamps."""
     return isinstance(psf, dict) and bool(psf.get("per_object"))
+
+
+def _per_object_mixture(psf: Any) -> bool:
+    """The per-object marker asks for a mixture fitted to each star (not the star's pixels)."""
+    return _is_per_object(psf) and psf.get("model", "pixel") == "mixture"
 
 
 def _is_pixel(psf: Any) -> bool:
@@ -181,7 +188,15 @@ def psf_json(psf: Any) -> dict:
         q = psf.get("oversample", 1)
         if isinstance(q, bool) or not isinstance(q, (int, np.integer)) or int(q) < 1:
             raise ShapesValueError(f"psf: a per-object PSF's oversample must be an integer >= 1, got {q!r}")
-        return {"per_object": True, "oversample": int(q)}
+        model = psf.get("model", "pixel")
+        if model not in ("pixel", "mixture"):
+            raise ShapesValueError(f"psf: a per-object PSF's model must be 'pixel' or 'mixture', got {model!r}")
+        if model == "pixel":
+            return {"per_object": True, "oversample": int(q)}
+        comps = psf.get("components")
+        if comps is not None and (isinstance(comps, bool) or not isinstance(comps, (int, np.integer)) or int(comps) < 1):
+            raise ShapesValueError(f"psf: a per-object mixture's components must be an integer >= 1 or None, got {comps!r}")
+        return {"per_object": True, "oversample": int(q), "model": "mixture", "components": None if comps is None else int(comps)}
     if _is_pixel(psf):
         star = config_psf(psf)
         return {"image": np.asarray(star.image, float).tolist(), "oversample": int(star.oversample)}

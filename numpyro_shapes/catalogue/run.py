@@ -356,12 +356,14 @@ def run_catalogue(
         psf: a :class:`~numpyro_shapes.profiles.PSFMixture` or a
             :class:`~numpyro_shapes.pixel_psf.PixelPSF` for every stamp. Without ``psf``
             and ``psf_sigma``, a PSF image in the input (npz/zarr array ``psf``, FITS
-            extension ``PSF``: one star for the file) is the PSF, as ``psf_model`` says.
-        psf_components: Gaussians of the mixture fitted to the input's PSF image (default
-            :data:`~numpyro_shapes.psf.DEFAULT_PSF_COMPONENTS`).
+            extension ``PSF``: one star for the file, or ``(n, py, px)``, one per object) is the
+            PSF, as ``psf_model`` says.
+        psf_components: Gaussians of the mixture fitted to the input's PSF image, or to each
+            object's star (default :data:`~numpyro_shapes.psf.DEFAULT_PSF_COMPONENTS`).
         psf_model: what the input's PSF image becomes: ``"mixture"`` (default), fitted by
             :func:`~numpyro_shapes.psf.fit_psf_image` (its residual is in the manifest and the
-            summary, and a poor fit warns, ``PSFFitWarning``); or ``"pixel"``, the star's own
+            summary, and a poor fit warns, ``PSFFitWarning``; with one star per object, a fit
+            per star, its residual in the column ``psf_residual``); or ``"pixel"``, the star's own
             pixels convolved by FFT (:func:`~numpyro_shapes.pixel_psf.pixel_psf`: for PSFs with
             rings, which no mixture follows, ``docs/api/psf.md``).
         psf_oversample: the stamps' pixel over the PSF image's (an integer >= 1: a star drawn
@@ -402,10 +404,9 @@ def run_catalogue(
     source = read_stamps(input, meta=meta)
     psf_residual = None
     if psf is None and psf_sigma is None and source.per_object_psf:
-        if psf_model != "pixel":
-            raise ShapesValueError(f"{str(input)!r} holds one PSF image per object {source.psf_shape}: use psf_model='pixel' "
-                                   "(--psf-model pixel), which convolves each object with its own star by FFT")
         kw["psf"] = {"per_object": True, "oversample": int(psf_oversample)}  # each chunk reads its objects' stars
+        if psf_model == "mixture":  # each star fitted by a Gaussian mixture (chunk._objects_mixtures)
+            kw["psf"].update(model="mixture", components=psf_components)
     elif psf is None and psf_sigma is None and source.psf_shape is not None:
         kw["psf"], psf_residual = _fit_file_psf(source, psf_components, psf_model, int(psf_oversample))
     elif psf_model == "pixel" and psf is None:

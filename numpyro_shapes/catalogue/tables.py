@@ -17,7 +17,7 @@ import numpy as np
 
 from ..errors import ShapesValueError
 from ..fit import FitStatus
-from .config import _STEM_ORDER, _STEMS, CatalogueConfig, _flat_names, _is_per_object
+from .config import _STEM_ORDER, _STEMS, CatalogueConfig, _flat_names, _is_per_object, _per_object_mixture
 
 _UNITS = {"e1": "", "e2": "", "size": "pix", "flux": "image units", "dx": "pix", "dy": "pix"}
 _PARAM_TEXT = {"e1": "ellipticity e1 (distortion; e1 > 0 along x)", "e2": "ellipticity e2 (distortion)",
@@ -40,6 +40,8 @@ def column_descriptions(config: CatalogueConfig, *, per_pixel_noise: bool = Fals
                 else "S/N nu = sqrt(sum I_i(e=(0.3,0))^2)/sigma_n of the reference galaxy (Miller et al.)"),
         "noise_sigma": ("image units", "effective pixel noise (mean 1/sigma_i^2)^(-1/2)" if per_pixel_noise else "pixel noise sigma_n"),
     }
+    if _per_object_mixture(config.psf):
+        d["psf_residual"] = ("", "max |mixture - star| / max star of the object's PSF mixture fit (NaN: no fit)")
     stems = [s for s in _STEM_ORDER if any(_STEMS[n] == s for n in _flat_names(config))]
     for p in config.estimators:
         what = "MAP" if p == "map" else "MLE"
