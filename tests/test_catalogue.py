@@ -26,7 +26,7 @@ fits = pytest.importorskip("astropy.io.fits")
 
 from numpyro_shapes import catalogue as cat  # noqa: E402
 from numpyro_shapes import cli, sims  # noqa: E402
-from numpyro_shapes.errors import ShapesShapeError, ShapesValueError  # noqa: E402
+from numpyro_shapes.errors import PSFFitWarning, ShapesShapeError, ShapesValueError  # noqa: E402
 from numpyro_shapes.fit import FitStatus  # noqa: E402
 
 N, CHUNK, SNR = 64, 16, 40.0
@@ -486,6 +486,17 @@ def test_one_star_per_object(tmp_path):
     assert names[3] == "NON_FINITE" and [n for i, n in enumerate(names) if i != 3] == ["CONVERGED"] * 4
     res = m.column("psf_residual").to_numpy()
     assert np.isnan(res[3]) and np.all(res[ok] < 1e-6)
+    assert list(m.column("psf_ok").to_numpy()) == [True, True, True, False, True]
+    # a star that one Gaussian cannot follow (a core and a halo) is flagged, not silently used
+    poor = bad.copy()
+    poor[2] = 0.5 * stars[2] + 0.5 * np.asarray(psf_image(PSFMixture(jnp.ones(1), 9.0 * jnp.asarray(covs[2])[None]), shape=(21, 21)))
+    np.savez(tmp_path / "poor.npz", images=images, noise_sigma=sigma, psf=poor)
+    with pytest.warns(PSFFitWarning, match="1 of 4 stars"):
+        cat.run_catalogue(tmp_path / "poor.npz", tmp_path / "p.parquet", psf_components=1, **kw)
+    p = pq.read_table(tmp_path / "p.parquet")
+    assert p.column("psf_residual").to_numpy()[2] > 1e-2 and not p.column("psf_ok").to_numpy()[2]
+    assert p.column("mle_status_name").to_numpy(zero_copy_only=False)[2] == "CONVERGED"
+    assert list(p.column("mle_valid").to_numpy()) == [True, True, False, False, True]
     from numpyro_shapes.catalogue import chunk as chunk_mod
 
     config = cat.make_config(estimators="mle", profile="exp", size=1.5, flux=2.0,

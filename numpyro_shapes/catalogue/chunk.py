@@ -179,10 +179,14 @@ def fit_chunk(source: StampSource, config: CatalogueConfig, start: int, stop: in
         else:
             cols["snr"] = np.asarray(snr_for_noise_sigma(sigma, _reference_setup(config, source.stamp_shape)))
     key = jax.random.PRNGKey(config.seed)
-    own_psf = {}
+    own_psf, psf_ok = {}, np.ones(m, bool)
     if _per_object_mixture(config.psf):
         own_psf, usable, cols["psf_residual"] = _objects_mixtures(config, source.read_psf(start, stop), finite)
         finite = finite & usable
+        from ..psf import PSF_RESIDUAL_LIMIT
+
+        # a star its mixture does not follow: the fit runs, its correction is not valid
+        psf_ok = cols["psf_ok"] = cols["psf_residual"] <= PSF_RESIDUAL_LIMIT
     elif _is_per_object(config.psf):
         own_psf, usable = _objects_stars(source, start, stop, int(config.psf.get("oversample", 1)), finite)
         finite = finite & usable
@@ -195,7 +199,7 @@ def fit_chunk(source: StampSource, config: CatalogueConfig, start: int, stop: in
             names = fit.spec.flat_names
             flat, hess = np.asarray(fit.flat), np.asarray(fit.hessian)
             est_c, noise_b, prior_b = np.asarray(cor.estimate), np.asarray(cor.noise), np.asarray(cor.prior)
-            valid = np.asarray(cor.valid) & finite
+            valid = np.asarray(cor.valid) & finite & psf_ok
             status = np.where(finite, np.asarray(fit.status), FitStatus.NON_FINITE).astype(np.int16)
             lp, gn, dec = (np.where(finite, np.asarray(a, dtype=np.float64), np.nan) for a in (fit.log_density, fit.grad_norm, fit.decrement))
             nit = np.where(finite, np.asarray(fit.n_iter), 0).astype(np.int32)
@@ -238,7 +242,7 @@ def fit_chunk(source: StampSource, config: CatalogueConfig, start: int, stop: in
         cols[f"{p}_snr_model"] = snr_m
     if per_pixel:  # S/N of the first estimator's fitted model over the noise (maps)
         cols["snr"] = cols[f"{config.estimators[0]}_snr_model"]
-    order = ["row", "id", "snr", "noise_sigma"] + (["psf_residual"] if "psf_residual" in cols else [])
+    order = ["row", "id", "snr", "noise_sigma"] + (["psf_residual", "psf_ok"] if "psf_residual" in cols else [])
     out = {k: cols[k] for k in order}
     out.update({k: v for k, v in cols.items() if k not in order})
     for c in source.meta_columns:
@@ -278,10 +282,11 @@ def _objects_mixtures(config: CatalogueConfig, stars: np.ndarray, finite: np.nda
 
     A row is usable where its star is finite with positive flux and its fit ran (a fit that
     raises leaves only its own object unfitted, status ``NON_FINITE``); its slot in the compiled
-    batch takes another row's mixture, so no other row changes. The mixture fits of poor stars
-    are not flagged (a mixture that does not follow a PSF's rings is still the best mixture):
-    the ``psf_residual`` column says how well each star was followed, and one
-    :class:`~numpyro_shapes.errors.PSFFitWarning` per chunk counts the fits above the limit.
+    batch takes another row's mixture, so no other row changes. A star whose mixture's residual
+    is above :data:`~numpyro_shapes.psf.PSF_RESIDUAL_LIMIT` is flagged, not silently used: its
+    object is fitted through that mixture, but :func:`fit_chunk` writes ``psf_ok`` false and
+    ``valid`` false for it (so no shear averages it), and one
+    :class:`~numpyro_shapes.errors.PSFFitWarning` per chunk counts such stars.
 
     The order $q = \max_{i,j} q_{ij}$ over objects $i$ and galaxy-by-PSF components $j$ of
     ``galaxy_model``'s own orders for each object's mixture (``models._default_quad_order``):
@@ -316,8 +321,8 @@ def _objects_mixtures(config: CatalogueConfig, stars: np.ndarray, finite: np.nda
             fits[int(i)], residual[i] = got.psf, float(got.residual)
     poor = int(np.sum(residual > PSF_RESIDUAL_LIMIT))
     if poor:
-        warnings.warn(f"{poor} of {m} stars: the PSF mixture's residual is above {PSF_RESIDUAL_LIMIT:g} (column psf_residual)",
-                      PSFFitWarning, stacklevel=2)
+        warnings.warn(f"{poor} of {m} stars: the PSF mixture's residual is above {PSF_RESIDUAL_LIMIT:g}, so those objects are "
+                      "not valid (columns psf_residual, psf_ok); for PSFs with rings use psf_model='pixel'", PSFFitWarning, stacklevel=2)
     if not fits:  # nothing is fitted in this chunk: any mixture of the right structure fills the batch
         from ..psf import moffat_psf
 

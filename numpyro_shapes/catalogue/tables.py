@@ -42,6 +42,7 @@ def column_descriptions(config: CatalogueConfig, *, per_pixel_noise: bool = Fals
     }
     if _per_object_mixture(config.psf):
         d["psf_residual"] = ("", "max |mixture - star| / max star of the object's PSF mixture fit (NaN: no fit)")
+        d["psf_ok"] = ("", "psf_residual <= PSF_RESIDUAL_LIMIT (else the object's estimates are not valid)")
     stems = [s for s in _STEM_ORDER if any(_STEMS[n] == s for n in _flat_names(config))]
     for p in config.estimators:
         what = "MAP" if p == "map" else "MLE"
