@@ -113,7 +113,11 @@ SMALL_CALL_ROWS = 128
 def opt_level_for(n_rows: int) -> int | None:
     """The XLA optimisation level of the programs a call of ``n_rows`` rows compiles: ``0`` up to
     :data:`SMALL_CALL_ROWS` (a first call compiles in about half the time), else ``None``
-    (XLA's default, or the level ``XLA_FLAGS`` sets)."""
+    (XLA's default). ``None`` for every call where ``XLA_FLAGS`` sets a level
+    (``--xla_backend_optimization_level``): that level is then the user's choice for every
+    program, and small and large calls share their compiled programs (the test run sets 0)."""
+    if "--xla_backend_optimization_level=" in os.environ.get("XLA_FLAGS", ""):
+        return None
     return 0 if int(n_rows) <= SMALL_CALL_ROWS else None
 
 

@@ -213,14 +213,20 @@ def test_identity_keys_hold_their_objects():
     assert fit_mod._freeze(dist.Normal(0.0, 1.0)) == fit_mod._freeze(dist.Normal(0.0, 1.0))
 
 
-def test_small_calls_compile_at_level_0_and_large_calls_at_xlas_default():
+def test_small_calls_compile_at_level_0_and_large_calls_at_xlas_default(monkeypatch):
     """A call of at most ``SMALL_CALL_ROWS`` galaxies compiles its fit programs at XLA's LLVM
     level 0 (``opt_level`` in the runner's key and in the program's options), a larger call with
-    XLA's default (no level of its own); each galaxy's mode is the same in both (this run
-    compiles everything at ``TEST_OPT_LEVEL``; ``test_both_levels_give_the_same_fits`` compares
-    the two levels themselves)."""
+    XLA's default (no level of its own); each galaxy's mode is the same in both
+    (``test_both_levels_give_the_same_fits`` compares the two levels themselves). A level in
+    ``XLA_FLAGS`` (this run's ``TEST_OPT_LEVEL``) is every program's: no call sets its own."""
+    import os
+
     from numpyro_shapes import _xla
 
+    assert "--xla_backend_optimization_level=" in os.environ.get("XLA_FLAGS", "")  # set by conftest
+    assert _xla.opt_level_for(1) is None
+    flags = " ".join(f for f in os.environ["XLA_FLAGS"].split() if not f.startswith("--xla_backend_optimization_level="))
+    monkeypatch.setenv("XLA_FLAGS", flags)  # the process's XLA read its flags at start: only the package's rule changes
     assert _xla.opt_level_for(_xla.SMALL_CALL_ROWS) == 0 and _xla.opt_level_for(_xla.SMALL_CALL_ROWS + 1) is None
     base = dict(_xla.compiler_options())
     assert dict(_xla.program_options(None)) == base
