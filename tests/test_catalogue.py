@@ -514,3 +514,16 @@ def test_one_star_per_object(tmp_path):
     np.savez(tmp_path / "short.npz", images=images, noise_sigma=sigma, psf=stars[:3])
     with pytest.raises(ShapesShapeError, match=r"one PSF image per object needs shape \(5, py, px\)"):
         cat.read_stamps(tmp_path / "short.npz")
+
+
+@pytest.mark.parametrize("psf, match", [
+    ({"per_object": True, "oversample": 1, "model": "fft"}, "model must be 'pixel' or 'mixture'"),
+    ({"per_object": True, "oversample": 1, "model": "mixture", "components": 0}, "components must be an integer >= 1"),
+    ({"per_object": True, "oversample": 1, "model": "mixture", "components": 2.5}, "components must be an integer >= 1"),
+    ({"per_object": True, "oversample": 0, "model": "mixture"}, "oversample must be an integer >= 1"),
+])
+def test_bad_per_object_psf_settings_are_typed_errors(psf, match):
+    """A per-object PSF's marker names a known model, whole positive component counts and
+    oversampling; anything else is a typed error naming the field."""
+    with pytest.raises(ShapesValueError, match=match):
+        cat.make_config(estimators="mle", profile="exp", size=1.5, flux=2.0, psf=psf)
