@@ -91,14 +91,21 @@ _LAPACK_EXECUTION = threading.RLock()
 def compiler_options() -> tuple[tuple[str, Any], ...]:
     """The options :func:`jit` passes to XLA here: ``CPU_COMPILER_OPTIONS`` on a CPU backend
     that accepts them, else none (also none when ``NUMPYRO_SHAPES_CPU_OPTIONS=0``)."""
+    return tuple(sorted(CPU_COMPILER_OPTIONS.items())) if _cpu_accepts(CPU_COMPILER_OPTIONS) else ()
+
+
+def _cpu_accepts(opts: dict[str, Any]) -> bool:
+    """Whether the package's options apply here (a CPU backend, ``NUMPYRO_SHAPES_CPU_OPTIONS``
+    not ``0``) and XLA accepts ``opts``: a trivial function compiled with them, ahead of time (so
+    it compiles even when called while an outer function is being traced); an unknown option
+    raises there, never later."""
     if os.environ.get(_ENV, "1") == "0" or jax.default_backend() != "cpu":
-        return ()
-    opts = dict(CPU_COMPILER_OPTIONS)
-    try:  # AOT, so it compiles even when called while an outer function is being traced
+        return False
+    try:
         jax.jit(lambda x: x + 1, compiler_options=opts).lower(1.0).compile()
     except Exception:  # noqa: BLE001 - an older/newer jaxlib without these options
-        return ()
-    return tuple(sorted(opts.items()))
+        return False
+    return True
 
 
 #: Calls of at most this many rows (galaxies) compile the package's programs for them at XLA's
@@ -134,14 +141,8 @@ def program_options(opt_level: int | None = None) -> tuple[tuple[str, Any], ...]
 @functools.cache
 def _level_accepted() -> bool:
     """Whether this CPU backend takes ``xla_backend_optimization_level`` per compilation (probed
-    once, as :func:`compiler_options` probes its options; it may accept this one and not those)."""
-    if os.environ.get(_ENV, "1") == "0" or jax.default_backend() != "cpu":
-        return False
-    try:
-        jax.jit(lambda x: x + 1, compiler_options={"xla_backend_optimization_level": 0}).lower(1.0).compile()
-    except Exception:  # noqa: BLE001 - a jaxlib without the option
-        return False
-    return True
+    once, on its own: a jaxlib may accept it and refuse ``CPU_COMPILER_OPTIONS``)."""
+    return _cpu_accepts({"xla_backend_optimization_level": 0})
 
 
 #: Environment variable naming the folder of JAX's persistent compilation cache that

@@ -250,6 +250,14 @@ def fit_chunk(source: StampSource, config: CatalogueConfig, start: int, stop: in
     return out
 
 
+def _star_totals(stars: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Each star's total over its finite pixels, ``(m,)``, and whether it is usable: every pixel
+    finite and a positive total."""
+    m = stars.shape[0]
+    total = np.sum(np.where(np.isfinite(stars), stars, 0.0).reshape(m, -1), axis=1)
+    return total, np.all(np.isfinite(stars.reshape(m, -1)), axis=1) & (total > 0)
+
+
 def _objects_stars(source: StampSource, start: int, stop: int, oversample: int, finite: np.ndarray) -> tuple[dict, np.ndarray]:
     """``({"psf": per_galaxy(PixelPSF)}, usable)``: the stars of rows ``[start, stop)``, each
     normalised to unit sum, and which rows have a usable star (finite, total flux > 0). A row
@@ -262,8 +270,7 @@ def _objects_stars(source: StampSource, start: int, stop: int, oversample: int, 
 
     stars = source.read_psf(start, stop)
     m = stars.shape[0]
-    total = np.sum(np.where(np.isfinite(stars), stars, 0.0).reshape(m, -1), axis=1)
-    usable = np.all(np.isfinite(stars.reshape(m, -1)), axis=1) & (total > 0)
+    total, usable = _star_totals(stars)
     good = usable & finite
     if good.any() and not good.all():
         j = int(np.flatnonzero(good)[0])
@@ -306,8 +313,7 @@ def _objects_mixtures(config: CatalogueConfig, stars: np.ndarray, finite: np.nda
     m = stars.shape[0]
     comps = config.psf.get("components") or DEFAULT_PSF_COMPONENTS
     scale = 1.0 / int(config.psf.get("oversample", 1))
-    total = np.sum(np.where(np.isfinite(stars), stars, 0.0).reshape(m, -1), axis=1)
-    usable = np.all(np.isfinite(stars.reshape(m, -1)), axis=1) & (total > 0)
+    _, usable = _star_totals(stars)
     residual = np.full(m, np.nan)
     fits: dict[int, PSFMixture] = {}
     with warnings.catch_warnings():
