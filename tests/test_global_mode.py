@@ -10,7 +10,7 @@ import pytest
 
 from numpyro_shapes import FitStatus, UniformDisk, fit_map, galaxy_model, sims
 from numpyro_shapes.errors import ShapesValueError
-from numpyro_shapes.fit import SCREEN_NEAR, SCREEN_RADIUS, rival_basin, screen_grid
+from numpyro_shapes.fit import SCREEN_FLAT, SCREEN_NEAR, SCREEN_RADIUS, rival_basin, screen_grid, second_rival
 
 pytestmark = pytest.mark.xdist_group("fast_fits")
 
@@ -67,6 +67,45 @@ def test_rival_basin_finds_the_far_local_minimum_and_only_it():
     np.testing.assert_allclose(rival_basin(jnp.asarray(f), 0.0, jnp.asarray(near), g).point, rival, atol=1e-12)
 
 
+def test_second_rival_takes_a_flat_near_point_then_the_far_side():
+    g = screen_grid(2)
+    pts = g.points
+    mode = np.array([0.45, 0.45])
+    h = 40.0 * np.eye(2)  # the mode's curvature: f = 20 |e - mode|^2 near it
+    bowl = 0.5 * np.einsum("ji,ik,jk->j", pts - mode, h, pts - mode)
+    near = np.flatnonzero((np.linalg.norm(pts - mode, axis=1) <= SCREEN_RADIUS) & (np.linalg.norm(pts - mode, axis=1) > SCREEN_RADIUS / 3))
+    assert near.size >= 2
+    none = rival_basin(jnp.asarray(bowl), 0.0, jnp.asarray(mode), g)
+    assert np.isinf(none.gap)
+    # a quadratic bowl: no grid point is flat, and with no first rival there is no far side
+    res = second_rival(jnp.asarray(bowl), 0.0, jnp.asarray(mode), jnp.asarray(h), g, none)
+    assert np.isinf(res.gap)
+    np.testing.assert_allclose(res.point, mode)
+    # one near point rises by less than SCREEN_FLAT of its prediction: it is the start
+    j = near[0]
+    f = bowl.copy()
+    f[j] = 0.9 * SCREEN_FLAT * bowl[j]
+    res = second_rival(jnp.asarray(f), 0.0, jnp.asarray(mode), jnp.asarray(h), g, none)
+    np.testing.assert_allclose(res.point, pts[j], atol=1e-12)
+    np.testing.assert_allclose(res.gap, f[j])
+    f[j] = 1.1 * SCREEN_FLAT * bowl[j]  # just above the ratio: none
+    assert np.isinf(second_rival(jnp.asarray(f), 0.0, jnp.asarray(mode), jnp.asarray(h), g, none).gap)
+    # the far side: a first rival in one direction, and far points within SCREEN_NEAR of the mode
+    # on both sides of it; the second start is the best one opposite the first
+    first = np.argmin(np.linalg.norm(pts - np.array([-0.57, 0.57]), axis=1))
+    other = np.argmin(np.linalg.norm(pts - np.array([0.8, 0.0]), axis=1))
+    same = np.argmin(np.linalg.norm(pts - np.array([0.0, 0.92]), axis=1))
+    f = bowl.copy()
+    f[[first, other, same]] = [0.2, 0.4, 0.3]
+    rb = rival_basin(jnp.asarray(f), 0.0, jnp.asarray(mode), g)
+    np.testing.assert_allclose(rb.point, pts[first])
+    res = second_rival(jnp.asarray(f), 0.0, jnp.asarray(mode), jnp.asarray(h), g, rb)
+    np.testing.assert_allclose(res.point, pts[other])
+    np.testing.assert_allclose(res.gap, 0.4)
+    f[other] = SCREEN_NEAR + 0.1  # above SCREEN_NEAR: no far-side start
+    assert np.isinf(second_rival(jnp.asarray(f), 0.0, jnp.asarray(mode), jnp.asarray(h), g, rb).gap)
+
+
 @pytest.fixture(scope="module")
 def reproducer():
     """Stamp 8174 of issue 33: e = (0.3, 0), S/N 10, where the fast fit without the screen stops
@@ -108,7 +147,30 @@ def test_issue_33_reproducer_returns_the_global_mode(reproducer):
         assert float(fit.log_density[i]) > float(without.log_density[i]) + 0.1, i
 
 
-def test_the_rotated_mode_gets_a_fit_of_its_own(monkeypatch):
+@pytest.fixture(scope="module")
+def stamps_202():
+    """``bench_global.py``'s 10^5 stamps (fixed e = (0.3, 0), S/N 10, seed 202) and their noise."""
+    _, key_n = jax.random.split(jax.random.PRNGKey(202))
+    st = sims.noisy_stamps(key_n, jnp.tile(jnp.array([0.3, 0.0]), (100_000, 1)), snr=10)
+    return np.asarray(st.image), float(st.noise_sigma)
+
+
+def test_the_screens_second_rival_finds_the_last_two_secondary_modes(stamps_202):
+    """Stamps 15728 and 68152 of ``bench_global.py``'s 10^5, the two that the first rival and the
+    rotated fit left ``CONVERGED`` at a secondary mode (log density 0.029 and 0.087 below the
+    independent search's global mode). 15728: the grid point beside the global mode lies within
+    SCREEN_RADIUS of the fitted one and rises 0.06 there, a sixth of the fitted mode's quadratic
+    prediction (rule 3). 68152: the best far grid point (the first rival) is on one side, the
+    global mode on the other (rule 4). The global modes are the search's
+    (``benchmarks/results/global_1e5_fixed_mle2_rotated.json``)."""
+    images, sigma = stamps_202
+    fit = fit_map(galaxy_model, images[[15728, 68152]], noise_sigma=sigma, peak=1.0)
+    assert fit.status_names() == ["CONVERGED", "CONVERGED"]
+    np.testing.assert_allclose(np.asarray(fit.params["e"]), [[0.63172, 0.18630], [0.74238, 0.20223]], atol=1e-4)
+    np.testing.assert_allclose(np.asarray(fit.log_density), [45.011072, 57.386579], atol=1e-5)
+
+
+def test_the_rotated_mode_gets_a_fit_of_its_own(monkeypatch, stamps_202):
     """Stamp 70966 of ``bench_global.py``'s 10^5 (fixed e, MLE, S/N 10, seed 202): the global
     mode is the fitted one's 90° rotation, log density 0.092 higher, and the grid's rival start
     (a gap 0.134 against the rotation's 0.136) leads back to the fitted mode. The second fit
@@ -116,9 +178,8 @@ def test_the_rotated_mode_gets_a_fit_of_its_own(monkeypatch):
     stops at the secondary mode and calls it CONVERGED (the case the 10^5 run counted)."""
     import numpyro_shapes.fit.api as api
 
-    _, key_n = jax.random.split(jax.random.PRNGKey(202))
-    st = sims.noisy_stamps(key_n, jnp.tile(jnp.array([0.3, 0.0]), (100_000, 1)), snr=10)
-    image, sigma = np.asarray(st.image)[70966], float(st.noise_sigma)
+    images, sigma = stamps_202
+    image = images[70966]
     fit = fit_map(galaxy_model, image, noise_sigma=sigma, peak=1.0)
     assert fit.status_names() == ["CONVERGED"]
     np.testing.assert_allclose(np.asarray(fit.params["e"][0]), [-0.71377, 0.14168], atol=1e-4)

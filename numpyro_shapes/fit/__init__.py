@@ -55,7 +55,8 @@ from .per_galaxy import PerGalaxy, per_galaxy
 from .problem import GaussianObservation, gaussian_observation
 from .results import ELLIPTICITY_SITES, FitSpec, FitStatus, MapFit
 from .robust import START_GROUP
-from .screen import SCREEN_ANGLES, SCREEN_NEAR, SCREEN_RADII, SCREEN_RADIUS, SCREEN_ROTATED_NEAR, SCREEN_STAGGER, ScreenGrid, ScreenResult, rival_basin, screen_grid
+from .screen import (SCREEN_ANGLES, SCREEN_FLAT, SCREEN_NEAR, SCREEN_RADII, SCREEN_RADIUS, SCREEN_ROTATED_NEAR, SCREEN_STAGGER, ScreenGrid,
+                     ScreenResult, rival_basin, screen_grid, second_rival)
 
 # the intermediate results, settings and private helpers, importable from the package as from
 # the module it replaces (the caches are the very objects the modules use)
@@ -92,6 +93,7 @@ __all__ = [
     "GaussianObservation",
     "screen_grid",
     "rival_basin",
+    "second_rival",
     "ScreenGrid",
     "ScreenResult",
 ]

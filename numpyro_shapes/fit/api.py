@@ -479,8 +479,8 @@ def _fit_from(starts: np.ndarray, rows: np.ndarray, fast: FastSettings, images: 
 
 def _resolve_rivals(out: FastFit, spec, fast: FastSettings, screen_gap: float, images: np.ndarray, sig, per_gal: bool,
                     model: Callable, model_kwargs: dict, batch_size: int, opt_level: int | None = None) -> tuple[FastFit, np.ndarray]:
-    r"""The screen's second fits: from the grid's rival (:func:`_resolve_rival`), then from the
-    mode's 90° rotation $-\hat e$ where its objective is within
+    r"""The screen's second fits: from the grid's rival (:func:`_resolve_rival`), from its second
+    rival (:func:`~numpyro_shapes.fit.screen.second_rival`), then from the mode's 90° rotation $-\hat e$ where its objective is within
     :data:`~numpyro_shapes.fit.screen.SCREEN_ROTATED_NEAR` of the mode's (and ``screen_gap``).
 
     Returns:
@@ -488,9 +488,11 @@ def _resolve_rivals(out: FastFit, spec, fast: FastSettings, screen_gap: float, i
     out, first = _resolve_rival(out, spec, fast, screen_gap, images, sig, per_gal, model, model_kwargs, batch_size, opt_level=opt_level)
     if out.rotated_gap is None:
         return out, first
-    out, second = _resolve_rival(out, spec, fast, min(screen_gap, SCREEN_ROTATED_NEAR), images, sig, per_gal, model,
-                                 model_kwargs, batch_size, which="rotated", opt_level=opt_level)
-    return out, np.union1d(first, second)
+    out, second = _resolve_rival(out, spec, fast, screen_gap, images, sig, per_gal, model, model_kwargs, batch_size,
+                                 which="second", opt_level=opt_level)
+    out, third = _resolve_rival(out, spec, fast, min(screen_gap, SCREEN_ROTATED_NEAR), images, sig, per_gal, model,
+                                model_kwargs, batch_size, which="rotated", opt_level=opt_level)
+    return out, np.union1d(np.union1d(first, second), third)
 
 
 def _resolve_rival(out: FastFit, spec, fast: FastSettings, screen_gap: float, images: np.ndarray, sig, per_gal: bool,
@@ -498,8 +500,8 @@ def _resolve_rival(out: FastFit, spec, fast: FastSettings, screen_gap: float, im
                    opt_level: int | None = None) -> tuple[FastFit, np.ndarray]:
     """One round of the screen's second fits, and the pick between the two modes.
 
-    Every converged row whose gap (``which``: ``"rival"``, the grid's rival basin, or
-    ``"rotated"``, the mode's 90° rotation) is below ``screen_gap`` is fitted again from that
+    Every converged row whose gap (``which``: ``"rival"``, the grid's rival basin, ``"second"``,
+    its second rival, or ``"rotated"``, the mode's 90° rotation) is below ``screen_gap`` is fitted again from that
     start (the full fast pass with twice its iterations, judged); a second fit that ends
     unconverged goes on once more from its end point. The second mode replaces the first where it converged
     with a higher log density; where both converged at distinct modes of equal density (to

@@ -18,7 +18,7 @@ from .._autodiff import pruned, staged, value_grad_hessian
 from .._xla import jit
 from .problem import _candidates, _flat_inverse, _latent_sites, gaussian_observation
 from .results import ELLIPTICITY_SITES, FitStatus, GalaxyFit
-from .screen import rival_basin, screen_grid
+from .screen import rival_basin, screen_grid, second_rival
 from .status import _information, _status
 
 
@@ -76,6 +76,8 @@ class FastFit(NamedTuple):
     rival_start: jax.Array | None = None  # (k,) that point with the mode's other parameters, in the model's parameters (flat)
     rotated_gap: jax.Array | None = None  # f at the mode's 90° rotation, -e, minus f at the mode
     rotated_start: jax.Array | None = None  # (k,) the mode with e -> -e (flat)
+    second_gap: jax.Array | None = None  # f at the screen's second rival grid point minus f at the mode (inf: none)
+    second_start: jax.Array | None = None  # (k,) that point with the mode's other parameters (flat)
 
 
 class _LMState(NamedTuple):
@@ -344,10 +346,12 @@ def _fit_one_fast(image, noise_sigma, x_start, plan: FastPlan, *, model, kwargs,
     e_hat = theta_flat[offset : offset + dim]
     f_mode = f_screen(theta_flat)
     rival = rival_basin(f_grid, f_mode, e_hat, grid)
+    second = second_rival(f_grid, f_mode, e_hat, at.curv[offset : offset + dim, offset : offset + dim], grid, rival)
     rotated = theta_flat.at[offset : offset + dim].set(-e_hat)  # the 90° rotation, the likeliest confusion
     f_rot = f_screen(rotated)
     gap_rot = jnp.where(jnp.isfinite(f_rot), f_rot - f_mode, jnp.inf)
-    return FastFit(fit, extra, rival.gap, theta_flat.at[offset : offset + dim].set(rival.point), gap_rot, rotated)
+    return FastFit(fit, extra, rival.gap, theta_flat.at[offset : offset + dim].set(rival.point), gap_rot, rotated,
+                   second.gap, theta_flat.at[offset : offset + dim].set(second.point))
 
 
 def _fast_path_refusal(model, kwargs, image, noise_sigma, key) -> str | None:
