@@ -26,7 +26,11 @@ always ``x``, for every ``t`` including NaN and inf) that XLA cannot fold away; 
 analysis. Two such programs executing at once from two threads (the package runs chunks from
 two threads) deadlock the same way, so on those versions a program that calls LAPACK also
 executes under one process-wide lock, to completion: one at a time, whichever thread runs it.
-``NUMPYRO_SHAPES_SERIAL_LAPACK=1`` (or ``0``) forces both on (off) for any version.
+``NUMPYRO_SHAPES_SERIAL_LAPACK=1`` (or ``0``) forces both on (off) for any version. With at
+most two free parameters (the paper's model) the fast fit's programs (its Newton steps, its
+diagnosis and ``fit_and_correct``'s first-order terms) call no LAPACK at all: their 2 x 2
+matrices have closed forms (:mod:`numpyro_shapes._linalg`), so those programs run beside each
+other from both threads on every version.
 
 **Stored programs.** JAX's persistent compilation cache skips the compilation of a program in a
 later process, not its tracing and lowering, which for a fit of the paper's model take longer

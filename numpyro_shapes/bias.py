@@ -71,6 +71,7 @@ from jax.flatten_util import ravel_pytree
 from numpyro import handlers
 
 from ._autodiff import derivatives, pruned
+from ._linalg import spd_inv, spd_solve
 from ._xla import jit, opt_level_for
 from .distributions import UniformDisk
 from .expansion import SPAN_ORDER, expected_mode_series, n_distinct_multi_indices
@@ -531,7 +532,7 @@ def first_order_gaussian(jac: jax.Array, hess: jax.Array, weight: jax.Array) -> 
         tuple: ``(b, F)`` with $b_i = -\tfrac12 F^{-1}_{ij}\sum_p w_p\mu_{p,j}F^{-1}_{km}\mu_{p,km}$.
     """
     fisher = jnp.einsum("p,pj,pk->jk", weight, jac, jac)
-    finv = jnp.linalg.inv(fisher)
+    finv = spd_inv(fisher)  # k <= 2: no LAPACK call in the program (numpyro_shapes._linalg)
     trace_term = jnp.einsum("km,pkm->p", finv, hess)  # F^{-1}_{km} mu_{p,km}
     b = -0.5 * finv @ jnp.einsum("p,pj,p->j", weight, jac, trace_term)
     return b, fisher
@@ -620,7 +621,7 @@ def second_order_expansion(
         hess = d2 + jnp.einsum("pabc,c->pab", d3, delta) + 0.5 * jnp.einsum("pabcd,c,d->pab", d4, delta, delta)
         grad_lp = l1 + l2 @ delta + 0.5 * jnp.einsum("abc,b,c->a", l3, delta, delta)
         b, fisher = first_order_gaussian(jac, hess, weight)
-        return jnp.stack([b, b + jnp.linalg.solve(fisher, grad_lp)])
+        return jnp.stack([b, b + spd_solve(fisher, grad_lp)])
 
     zero = jnp.zeros(d1.shape[1], dtype=d1.dtype)
     b0 = first_order_at(zero)
@@ -990,7 +991,7 @@ def _corrected(fit: MapFit, est: jax.Array, b: jax.Array, p: jax.Array, second=N
 def _first_order_at_mode(theta_flat, jac, hess, weight, log_prior):
     """The order-1 terms of :func:`correct` from the fit's own mean derivatives at the mode."""
     b, fisher = first_order_gaussian(jac, hess, weight)
-    return b, jnp.linalg.solve(fisher, jax.grad(log_prior)(theta_flat))
+    return b, spd_solve(fisher, jax.grad(log_prior)(theta_flat))
 
 
 def fit_and_correct(model: Callable, images: jax.Array, *, noise_sigma: jax.Array | None = None, **kwargs: Any) -> tuple[MapFit, Corrected]:

@@ -18,6 +18,7 @@ from .._autodiff import pruned, staged, value_grad_hessian
 from .._xla import jit
 from .problem import _candidates, _flat_inverse, _latent_sites, gaussian_observation
 from .results import ELLIPTICITY_SITES, FitStatus, GalaxyFit
+from .._linalg import eigh, spd_solve
 from .screen import rival_basin, screen_grid, second_rival
 from .status import _information, _status
 
@@ -255,10 +256,10 @@ def _fit_one_fast(image, noise_sigma, x_start, plan: FastPlan, *, model, kwargs,
 
     def propose(s: _LMState) -> _LMState:
         """Levenberg–Marquardt step from the accepted point (|eigenvalues| of the curvature)."""
-        evals, evecs = jnp.linalg.eigh(s.curv)
+        evals, evecs = eigh(s.curv)  # k <= 2: no LAPACK call in the program (numpyro_shapes._linalg)
         curv = jnp.maximum(jnp.abs(evals), 1e-12 * jnp.max(jnp.abs(evals)))
         hp = (evecs * curv) @ evecs.T
-        delta = -jnp.linalg.solve(hp + s.lam * jnp.diag(jnp.diag(hp)), s.grad)
+        delta = -spd_solve(hp + s.lam * jnp.diag(jnp.diag(hp)), s.grad)
         return s._replace(x_try=jnp.where(jnp.all(jnp.isfinite(delta)), s.x_acc + delta, s.x_acc))
 
     def judge(s: _LMState, t: _Terms) -> _LMState:

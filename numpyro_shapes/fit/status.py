@@ -11,6 +11,7 @@ import jax
 import jax.numpy as jnp
 from jax.flatten_util import ravel_pytree
 
+from .._linalg import eigh
 from .results import ELLIPTICITY_SITES, FitStatus
 
 
@@ -31,8 +32,9 @@ def _status(theta, names, lp, g, h, tol, boundary) -> Diagnosis:
     (``|e| > 1 - boundary`` for an ellipticity site), ``NOT_A_MAXIMUM`` (``h`` not positive
     definite), ``CONVERGED`` (``λ² < tol``) and ``MAX_ITERATIONS``."""
     theta_flat, _ = ravel_pytree(theta)
-    pd = jnp.min(jnp.linalg.eigvalsh(h)) > 0
-    dec = g @ jnp.linalg.solve(h, g)
+    evals, evecs = eigh(h)  # k <= 2: no LAPACK call (numpyro_shapes._linalg)
+    pd = jnp.min(evals) > 0
+    dec = jnp.sum((evecs.T @ g) ** 2 / evals)  # g^T h^{-1} g
     finite = jnp.isfinite(lp) & jnp.all(jnp.isfinite(theta_flat)) & jnp.all(jnp.isfinite(g)) & jnp.all(jnp.isfinite(h))
     on_edge = jnp.array(False)
     for k in names:
