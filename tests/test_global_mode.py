@@ -10,7 +10,7 @@ import pytest
 
 from numpyro_shapes import FitStatus, UniformDisk, fit_map, galaxy_model, sims
 from numpyro_shapes.errors import ShapesValueError
-from numpyro_shapes.fit import SCREEN_FLAT, SCREEN_NEAR, SCREEN_RADIUS, rival_basin, screen_grid, second_rival
+from numpyro_shapes.fit import SCREEN_FLAT, SCREEN_FLAT_RISE, SCREEN_NEAR, SCREEN_RADIUS, rival_basin, screen_grid, second_rival
 
 pytestmark = pytest.mark.xdist_group("fast_fits")
 
@@ -102,7 +102,15 @@ def test_second_rival_takes_a_flat_near_point_then_the_far_side():
     res = second_rival(jnp.asarray(f), 0.0, jnp.asarray(mode), jnp.asarray(h), g, rb)
     np.testing.assert_allclose(res.point, pts[other])
     np.testing.assert_allclose(res.gap, 0.4)
-    f[other] = SCREEN_NEAR + 0.1  # above SCREEN_NEAR: no far-side start
+    # above SCREEN_NEAR: no far-side start; rule 3 then takes the flattest grid point (rise
+    # below SCREEN_FLAT of the bowl's prediction and below SCREEN_FLAT_RISE)
+    f[other] = SCREEN_NEAR + 0.1
+    res = second_rival(jnp.asarray(f), 0.0, jnp.asarray(mode), jnp.asarray(h), g, rb)
+    ratio = np.where(np.linalg.norm(pts - mode, axis=1) > SCREEN_RADIUS / 3, f / np.maximum(bowl, 1e-300), np.inf)
+    ratio[(f >= SCREEN_FLAT * bowl) | (f >= SCREEN_FLAT_RISE)] = np.inf
+    assert np.isfinite(ratio.min())
+    np.testing.assert_allclose(res.point, pts[np.argmin(ratio)])
+    f[[first, other, same]] = SCREEN_FLAT_RISE + 0.1  # above both rules' limits: none
     assert np.isinf(second_rival(jnp.asarray(f), 0.0, jnp.asarray(mode), jnp.asarray(h), g, rb).gap)
 
 
@@ -155,19 +163,24 @@ def stamps_202():
     return np.asarray(st.image), float(st.noise_sigma)
 
 
-def test_the_screens_second_rival_finds_the_last_two_secondary_modes(stamps_202):
-    """Stamps 15728 and 68152 of ``bench_global.py``'s 10^5, the two that the first rival and the
-    rotated fit left ``CONVERGED`` at a secondary mode (log density 0.029 and 0.087 below the
-    independent search's global mode). 15728: the grid point beside the global mode lies within
-    SCREEN_RADIUS of the fitted one and rises 0.06 there, a sixth of the fitted mode's quadratic
-    prediction (rule 3). 68152: the best far grid point (the first rival) is on one side, the
-    global mode on the other (rule 4). The global modes are the search's
-    (``benchmarks/results/global_1e5_fixed_mle2_rotated.json``)."""
+def test_the_screens_second_rival_finds_the_last_secondary_modes(stamps_202):
+    """Stamps 15728 and 68152 of ``bench_global.py``'s 10^5 (seed 202), the two that the first
+    rival and the rotated fit left ``CONVERGED`` at a secondary mode (log density 0.029 and
+    0.087 below the independent search's global mode), and stamp 75746 of seed 303's 10^5
+    (0.163 below). 15728: the grid point beside the global mode lies within SCREEN_RADIUS of the
+    fitted one and rises 0.06 there, a sixth of the fitted mode's quadratic prediction (rule 3).
+    68152: the best far grid point (the first rival) is on one side, the global mode on the
+    other (rule 4). 75746: the grid point 0.13 from the global mode rises 0.515, just beyond
+    rule 2's SCREEN_NEAR, and 0.09 of its prediction (rule 3). The global modes are the
+    search's (``benchmarks/results/global_1e5_fixed_mle2_rotated.json``,
+    ``global_1e5_fixed_mle2_seed303.json``)."""
     images, sigma = stamps_202
-    fit = fit_map(galaxy_model, images[[15728, 68152]], noise_sigma=sigma, peak=1.0)
-    assert fit.status_names() == ["CONVERGED", "CONVERGED"]
-    np.testing.assert_allclose(np.asarray(fit.params["e"]), [[0.63172, 0.18630], [0.74238, 0.20223]], atol=1e-4)
-    np.testing.assert_allclose(np.asarray(fit.log_density), [45.011072, 57.386579], atol=1e-5)
+    _, key_n = jax.random.split(jax.random.PRNGKey(303))
+    other = np.asarray(sims.noisy_stamps(key_n, jnp.tile(jnp.array([0.3, 0.0]), (100_000, 1)), snr=10).image[75746])
+    fit = fit_map(galaxy_model, np.concatenate([images[[15728, 68152]], other[None]]), noise_sigma=sigma, peak=1.0)
+    assert fit.status_names() == ["CONVERGED"] * 3
+    np.testing.assert_allclose(np.asarray(fit.params["e"]), [[0.63172, 0.18630], [0.74238, 0.20223], [0.28649, 0.66617]], atol=1e-4)
+    np.testing.assert_allclose(np.asarray(fit.log_density), [45.011072, 57.386579, 28.005794], atol=1e-5)
 
 
 def test_the_rotated_mode_gets_a_fit_of_its_own(monkeypatch, stamps_202):
@@ -175,9 +188,16 @@ def test_the_rotated_mode_gets_a_fit_of_its_own(monkeypatch, stamps_202):
     mode is the fitted one's 90° rotation, log density 0.092 higher, and the grid's rival start
     (a gap 0.134 against the rotation's 0.136) leads back to the fitted mode. The second fit
     from -e finds it; with that fit switched off (``SCREEN_ROTATED_NEAR`` = -inf) the fast path
-    stops at the secondary mode and calls it CONVERGED (the case the 10^5 run counted)."""
+    stops at the secondary mode and calls it CONVERGED (the case the 10^5 run counted). The
+    screen's second rival (rule 3) finds it too, so it is switched off here throughout."""
     import numpyro_shapes.fit.api as api
 
+    first_only = api._resolve_rival
+
+    def without_second(out, *args, which="rival", **kwargs):
+        return (out, np.zeros(0, np.int64)) if which == "second" else first_only(out, *args, which=which, **kwargs)
+
+    monkeypatch.setattr(api, "_resolve_rival", without_second)
     images, sigma = stamps_202
     image = images[70966]
     fit = fit_map(galaxy_model, image, noise_sigma=sigma, peak=1.0)

@@ -55,7 +55,7 @@ from .per_galaxy import PerGalaxy, per_galaxy
 from .problem import GaussianObservation, gaussian_observation
 from .results import ELLIPTICITY_SITES, FitSpec, FitStatus, MapFit
 from .robust import START_GROUP
-from .screen import (SCREEN_ANGLES, SCREEN_FLAT, SCREEN_NEAR, SCREEN_RADII, SCREEN_RADIUS, SCREEN_ROTATED_NEAR, SCREEN_STAGGER, ScreenGrid,
+from .screen import (SCREEN_ANGLES, SCREEN_FLAT, SCREEN_FLAT_RISE, SCREEN_NEAR, SCREEN_RADII, SCREEN_RADIUS, SCREEN_ROTATED_NEAR, SCREEN_STAGGER, ScreenGrid,
                      ScreenResult, rival_basin, screen_grid, second_rival)
 
 # the intermediate results, settings and private helpers, importable from the package as from

@@ -485,14 +485,15 @@ def _resolve_rivals(out: FastFit, spec, fast: FastSettings, screen_gap: float, i
 
     Returns:
         ``(out, unresolved)``: as :func:`_resolve_rival`, the rows of both passes."""
-    out, first = _resolve_rival(out, spec, fast, screen_gap, images, sig, per_gal, model, model_kwargs, batch_size, opt_level=opt_level)
-    if out.rotated_gap is None:
-        return out, first
-    out, second = _resolve_rival(out, spec, fast, screen_gap, images, sig, per_gal, model, model_kwargs, batch_size,
-                                 which="second", opt_level=opt_level)
-    out, third = _resolve_rival(out, spec, fast, min(screen_gap, SCREEN_ROTATED_NEAR), images, sig, per_gal, model,
-                                model_kwargs, batch_size, which="rotated", opt_level=opt_level)
-    return out, np.union1d(np.union1d(first, second), third)
+    rounds = [("rival", screen_gap)]
+    if out.rotated_gap is not None:
+        rounds += [("second", screen_gap), ("rotated", min(screen_gap, SCREEN_ROTATED_NEAR))]
+    unresolved = np.zeros(0, np.int64)
+    for which, gap in rounds:
+        out, rows = _resolve_rival(out, spec, fast, gap, images, sig, per_gal, model, model_kwargs, batch_size, which=which,
+                                   opt_level=opt_level)
+        unresolved = np.union1d(unresolved, rows)
+    return out, unresolved
 
 
 def _resolve_rival(out: FastFit, spec, fast: FastSettings, screen_gap: float, images: np.ndarray, sig, per_gal: bool,

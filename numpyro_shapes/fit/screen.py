@@ -14,9 +14,10 @@ within :data:`SCREEN_NEAR` of the mode's $f$ may sit beside a basin narrower tha
 spacing. That point and its gap $\Delta = f_\text{grid} - f(\hat e)$ are returned; a gap below
 the fit's ``screen_gap`` sends the galaxy to a second fast fit started there, and the better of
 the two modes wins (:func:`~numpyro_shapes.fit.fit_map`). A second start from the same grid
-(:func:`second_rival`) covers the two shapes of ambiguity one start misses: a basin inside
-:data:`SCREEN_RADIUS`, seen as a grid point where $f$ rises far less than the mode's own
-curvature predicts, and a rival on the far side of the mode from the first start. Beside the grid, the mode's 90°
+(:func:`second_rival`) covers the two shapes of ambiguity one start misses: a basin near a
+grid point where $f$ rises far less than the mode's own curvature predicts (inside
+:data:`SCREEN_RADIUS`, or farther than rule 2's :data:`SCREEN_NEAR` reaches), and a rival on
+the far side of the mode from the first start. Beside the grid, the mode's 90°
 rotation $-\hat e$ gets a second fit of its own where $f(-\hat e) - f(\hat e)$ is below
 :data:`SCREEN_ROTATED_NEAR`: the orientation a small galaxy is most often confused with, which a
 grid rival can edge out by a hundredth of a unit and miss.
@@ -55,10 +56,13 @@ SCREEN_NEAR = 0.5
 #: A grid local minimum closer than this to the mode is the mode's own basin.
 SCREEN_RADIUS = 0.3
 
-#: A grid point within :data:`SCREEN_RADIUS` of the mode where the objective has risen by less
-#: than this fraction of the mode's own quadratic prediction gets a second rival fit
+#: A grid point where the objective has risen by less than this fraction of the mode's own
+#: quadratic prediction (and by less than :data:`SCREEN_FLAT_RISE`) gets a second rival fit
 #: (:func:`second_rival`, rule 3).
 SCREEN_FLAT = 0.3
+
+#: The largest rise of rule 3's grid point above the mode.
+SCREEN_FLAT_RISE = 1.0
 
 #: The mode's 90° rotation, $-\hat e$ (the orientation a small, noisy galaxy is most often
 #: confused with), gets a second fit of its own where its objective is within this of the
@@ -168,23 +172,27 @@ def rival_basin(f_grid: jax.Array, f_mode: jax.Array, e_mode: jax.Array, grid: S
 
 def second_rival(f_grid: jax.Array, f_mode: jax.Array, e_mode: jax.Array, curvature: jax.Array, grid: ScreenGrid,
                  first: ScreenResult, radius: float = SCREEN_RADIUS, near: float = SCREEN_NEAR,
-                 flat: float = SCREEN_FLAT) -> ScreenResult:
+                 flat: float = SCREEN_FLAT, flat_rise: float = SCREEN_FLAT_RISE) -> ScreenResult:
     r"""A second start for a rival fit, beside :func:`rival_basin`'s ``first``.
 
-    Two rules, in order. (3) A grid point $e_j$ within ``radius`` of $\hat e$ (and farther
-    than ``radius / 3``, where the prediction is not yet informative) whose rise
-    $\Delta_j = f(e_j) - f(\hat e)$ is below ``flat`` times the mode's quadratic prediction
+    Two rules: (4) where it finds a point, else (3). (3) A grid point $e_j$ farther than
+    ``radius / 3`` from $\hat e$ (closer, the prediction is not yet informative) whose rise
+    $\Delta_j = f(e_j) - f(\hat e)$ is below ``flat_rise`` and below ``flat`` times the mode's
+    quadratic prediction
 
     $$q_j = \tfrac12\,(e_j - \hat e)^\top H_{ee}\,(e_j - \hat e),$$
 
     $H_{ee}$ the ellipticity block of $-\nabla^2 \log p$ at the mode (the other parameters held,
-    as on the grid): the mode's basin flattens towards $e_j$, as it does where a second basin
-    lies just beyond; of those, the point of least ratio $\Delta_j / q_j$. Rule (1) treats such a
-    point as the mode's own basin. (4) Where there is none, the best grid point farther than
-    ``radius`` within ``near`` of the mode's $f$ on the other side of the mode from ``first``
-    (its direction from $\hat e$ more than 90° from ``first``'s): a shallow likelihood ridge at
-    nearly constant $\lvert e\rvert$ has rivals in both directions of orientation, and one fit
-    goes one way.
+    as on the grid): the mode's basin flattens towards $e_j$ far more than its curvature says,
+    as it does where a second basin lies near $e_j$; of those, the point of least ratio
+    $\Delta_j / q_j$. Rule (1) treats such a point within ``radius`` as the mode's own basin, and
+    rule (2) takes a far one only within ``near`` of the mode, while the grid point nearest a
+    rival basin can sit higher than that above it. (4) Where ``first`` is a start, the best
+    grid point farther than ``radius`` within ``near`` of the mode's $f$ on the other side of
+    the mode from it (its direction from $\hat e$ more than 90° from ``first``'s): a shallow
+    likelihood ridge at nearly constant $\lvert e\rvert$ has rivals in both directions of
+    orientation, and one fit goes one way. (4) comes first: its point is the other end of the
+    ridge that ``first`` started along, which rule (3)'s flattest point need not be.
 
     Args:
         f_grid: ``(m,)`` the objective at the grid points (as for :func:`rival_basin`).
@@ -195,9 +203,11 @@ def second_rival(f_grid: jax.Array, f_mode: jax.Array, e_mode: jax.Array, curvat
         first: :func:`rival_basin`'s result for the same galaxy.
         radius, near: as for :func:`rival_basin`.
         flat: the ratio $\Delta_j / q_j$ under which rule (3) applies.
+        flat_rise: the rise $\Delta_j$ under which rule (3) applies.
 
     Returns:
-        ScreenResult: the gap at the point chosen (``inf`` if neither rule finds one) and that point.
+        ScreenResult: the gap at the point chosen (``inf`` if the rule that applies finds
+        none) and that point.
     """
     f = jnp.where(jnp.isfinite(f_grid), f_grid, jnp.inf)
     points = jnp.asarray(grid.points)
@@ -205,14 +215,14 @@ def second_rival(f_grid: jax.Array, f_mode: jax.Array, e_mode: jax.Array, curvat
     dist = jnp.linalg.norm(step, axis=-1)
     rise = f - f_mode
     q = 0.5 * jnp.einsum("ji,ik,jk->j", step, curvature, step)
-    flat_point = (dist <= radius) & (dist > radius / 3) & (q > 0) & (rise < flat * q)
+    flat_point = (dist > radius / 3) & (q > 0) & (rise < flat * q) & (rise < flat_rise)
     ratio = jnp.where(flat_point, rise / jnp.where(q > 0, q, 1.0), jnp.inf)
     i = jnp.argmin(ratio)
     towards = first.point - e_mode
     opposite = (step @ towards < 0) & jnp.isfinite(first.gap)
     other = jnp.where((dist > radius) & opposite & (rise < near), f, jnp.inf)
     k = jnp.argmin(other)
-    use_flat = jnp.isfinite(ratio[i])
-    found = use_flat | jnp.isfinite(other[k])
-    j = jnp.where(use_flat, i, k)
+    use_other = jnp.isfinite(other[k])
+    found = use_other | jnp.isfinite(ratio[i])
+    j = jnp.where(use_other, k, i)
     return ScreenResult(jnp.where(found, rise[j], jnp.inf), jnp.where(found, points[j], e_mode))
