@@ -201,7 +201,8 @@ def second_rival(f_grid: jax.Array, f_mode: jax.Array, e_mode: jax.Array, curvat
         curvature: ``(d, d)`` $H_{ee}$ at the mode.
         grid: the grid (:func:`screen_grid`).
         first: :func:`rival_basin`'s result for the same galaxy.
-        radius, near: as for :func:`rival_basin`.
+        radius: as for :func:`rival_basin`.
+        near: as for :func:`rival_basin` (rule 4's limit on the rise).
         flat: the ratio $\Delta_j / q_j$ under which rule (3) applies.
         flat_rise: the rise $\Delta_j$ under which rule (3) applies.
 
