@@ -7,9 +7,8 @@ in :data:`numpyro_shapes._xla.DEADLOCKING_JAXLIB` a program with LAPACK calls mu
 (:mod:`numpyro_shapes._xla`), so the two chunk threads of a fit would take turns. For
 $k \le 2$ the functions here are closed forms of a few elementwise operations: the program
 has no LAPACK call, vectorises over the batch like the rest of the fit and runs beside other
-programs. For $k \ge 3$ they are ``jnp.linalg``'s (an unrolled Jacobi eigensolver for $k = 6$
-was measured: it compiled the 6-free fit's program for 15 s against 8 s, for a 4% faster fit;
-``docs/performance.md``).
+programs. For $k \ge 3$ they are ``jnp.linalg``'s: an unrolled eigensolver there compiles far
+longer than it saves (measured in ``docs/performance.md``).
 
 **Eigenvalues of** $A = \begin{pmatrix} a & b \\ b & d \end{pmatrix}$ by one Jacobi rotation
 (Golub & Van Loan, *Matrix Computations*, §8.5), which is exact for $k = 2$: with
