@@ -10,7 +10,8 @@ import pytest
 
 from numpyro_shapes import FitStatus, UniformDisk, fit_map, galaxy_model, sims
 from numpyro_shapes.errors import ShapesValueError
-from numpyro_shapes.fit import SCREEN_FLAT, SCREEN_FLAT_RISE, SCREEN_NEAR, SCREEN_RADIUS, rival_basin, screen_grid, second_rival
+from numpyro_shapes.fit import (SCREEN_FLAT, SCREEN_FLAT_RISE, SCREEN_NEAR, SCREEN_RADIUS, SCREEN_VALLEY_STEPS, flat_rival, rival_basin,
+                                screen_grid, second_rival, valley_points)
 
 pytestmark = pytest.mark.xdist_group("fast_fits")
 
@@ -181,6 +182,61 @@ def test_the_screens_second_rival_finds_the_last_secondary_modes(stamps_202):
     assert fit.status_names() == ["CONVERGED"] * 3
     np.testing.assert_allclose(np.asarray(fit.params["e"]), [[0.63172, 0.18630], [0.74238, 0.20223], [0.28649, 0.66617]], atol=1e-4)
     np.testing.assert_allclose(np.asarray(fit.log_density), [45.011072, 57.386579, 28.005794], atol=1e-5)
+
+
+def test_valley_points_follow_the_flattest_direction_and_flat_rival_judges_them():
+    """The probe's points lie along the eigenvector of H_ee's least eigenvalue (whichever way the
+    matrix is written), those beyond the edge are marked outside, and rule 3 over them takes a
+    point whose rise is below SCREEN_FLAT of its quadratic prediction, and only such a point."""
+    mode = np.array([0.35, -0.35])
+    rot = np.array([[np.cos(0.6), -np.sin(0.6)], [np.sin(0.6), np.cos(0.6)]])
+    h = rot @ np.diag([51.0, 3.5]) @ rot.T  # flattest along rot[:, 1]
+    pts, inside = valley_points(jnp.asarray(mode), jnp.asarray(h))
+    steps = np.asarray(SCREEN_VALLEY_STEPS)
+    v = rot[:, 1] * np.sign(np.dot(np.asarray(pts[-1]) - mode, rot[:, 1]) * steps[-1])
+    np.testing.assert_allclose(pts, mode + steps[:, None] * v, atol=1e-12)
+    assert bool(np.all(inside))
+    edge_pts, edge_in = valley_points(jnp.asarray([0.8, 0.0]), jnp.asarray(np.diag([2.0, 50.0])))
+    edge_pts, edge_in = np.asarray(edge_pts), np.asarray(edge_in)
+    assert edge_in.sum() == 2  # 0.8 -/+ 0.2 and 0.4 along e1 inside; 1.0 and 1.2 beyond the edge
+    np.testing.assert_allclose(np.sort(edge_pts[edge_in, 0]), [0.4, 0.6], atol=1e-12)
+    np.testing.assert_allclose(edge_pts[~edge_in], [[0.8, 0.0]] * 2)  # outside: the mode itself
+    q = 0.5 * np.einsum("ji,ik,jk->j", np.asarray(pts) - mode, h, np.asarray(pts) - mode)
+    f = q.copy()  # a quadratic basin: nothing flat
+    assert np.isinf(flat_rival(jnp.asarray(f), 0.0, jnp.asarray(mode), jnp.asarray(h), pts).gap)
+    f[3] = 0.9 * SCREEN_FLAT * q[3]  # the far end flattens: a start there
+    res = flat_rival(jnp.asarray(f), 0.0, jnp.asarray(mode), jnp.asarray(h), pts)
+    np.testing.assert_allclose(res.point, pts[3], atol=1e-12)
+    np.testing.assert_allclose(res.gap, f[3])
+    f[3] = np.inf  # a point outside the support counts as +inf
+    assert np.isinf(flat_rival(jnp.asarray(f), 0.0, jnp.asarray(mode), jnp.asarray(h), pts).gap)
+
+
+def test_the_valley_probe_finds_the_mode_at_the_end_of_a_flat_valley(monkeypatch):
+    """Stamp 81937 of ``bench_global.py``'s 10^5 (fixed e, MLE, S/N 10, seed 404), the one stamp
+    the grid's rounds left ``CONVERGED`` at a secondary mode (0.0084 below the independent
+    search's global mode, ``benchmarks/results/global_1e5_fixed_mle2_seed404.json``): the
+    fitted mode's curvature has eigenvalues 3.5 and 51, the global mode lies 0.36 away along
+    the flat direction, and no grid point lies in that valley. The probe along the flattest
+    direction finds it; with that round switched off the fit stops at the secondary mode."""
+    _, key_n = jax.random.split(jax.random.PRNGKey(404))
+    st = sims.noisy_stamps(key_n, jnp.tile(jnp.array([0.3, 0.0]), (100_000, 1)), snr=10)
+    image, sigma = np.asarray(st.image[81937]), float(st.noise_sigma)
+    fit = fit_map(galaxy_model, image, noise_sigma=sigma, peak=1.0)
+    assert fit.status_names() == ["CONVERGED"]
+    np.testing.assert_allclose(np.asarray(fit.params["e"][0]), [0.56451, -0.05610], atol=1e-4)
+    np.testing.assert_allclose(np.asarray(fit.log_density), [57.788314], atol=1e-5)
+    from numpyro_shapes.fit import api
+
+    orig = api._resolve_rival
+
+    def no_valley(out, *args, which="rival", **kw):
+        return (out, np.zeros(0, np.int64)) if which == "valley" else orig(out, *args, which=which, **kw)
+
+    monkeypatch.setattr(api, "_resolve_rival", no_valley)
+    old = fit_map(galaxy_model, image, noise_sigma=sigma, peak=1.0)
+    assert old.status_names() == ["CONVERGED"]
+    np.testing.assert_allclose(np.asarray(old.params["e"][0]), [0.35491, -0.34563], atol=1e-4)
 
 
 def test_the_rotated_mode_gets_a_fit_of_its_own(monkeypatch, stamps_202):

@@ -55,8 +55,9 @@ from .per_galaxy import PerGalaxy, per_galaxy
 from .problem import GaussianObservation, gaussian_observation
 from .results import ELLIPTICITY_SITES, FitSpec, FitStatus, MapFit
 from .robust import START_GROUP
-from .screen import (SCREEN_ANGLES, SCREEN_FLAT, SCREEN_FLAT_RISE, SCREEN_NEAR, SCREEN_RADII, SCREEN_RADIUS, SCREEN_ROTATED_NEAR, SCREEN_STAGGER, ScreenGrid,
-                     ScreenResult, rival_basin, screen_grid, second_rival)
+from .screen import (SCREEN_ANGLES, SCREEN_FLAT, SCREEN_FLAT_RISE, SCREEN_NEAR, SCREEN_RADII, SCREEN_RADIUS, SCREEN_ROTATED_NEAR, SCREEN_STAGGER,
+                     SCREEN_VALLEY_EDGE, SCREEN_VALLEY_STEPS, ScreenGrid, ScreenResult, flat_rival, rival_basin, screen_grid,
+                     second_rival, valley_points)
 
 # the intermediate results, settings and private helpers, importable from the package as from
 # the module it replaces (the caches are the very objects the modules use)
@@ -94,6 +95,8 @@ __all__ = [
     "screen_grid",
     "rival_basin",
     "second_rival",
+    "flat_rival",
+    "valley_points",
     "ScreenGrid",
     "ScreenResult",
 ]

@@ -487,7 +487,7 @@ def _resolve_rivals(out: FastFit, spec, fast: FastSettings, screen_gap: float, i
         ``(out, unresolved)``: as :func:`_resolve_rival`, the rows of both passes."""
     rounds = [("rival", screen_gap)]
     if out.rotated_gap is not None:
-        rounds += [("second", screen_gap), ("rotated", min(screen_gap, SCREEN_ROTATED_NEAR))]
+        rounds += [("second", screen_gap), ("valley", screen_gap), ("rotated", min(screen_gap, SCREEN_ROTATED_NEAR))]
     unresolved = np.zeros(0, np.int64)
     for which, gap in rounds:
         out, rows = _resolve_rival(out, spec, fast, gap, images, sig, per_gal, model, model_kwargs, batch_size, which=which,

@@ -19,7 +19,7 @@ from .._xla import jit
 from .problem import _candidates, _flat_inverse, _latent_sites, gaussian_observation
 from .results import ELLIPTICITY_SITES, FitStatus, GalaxyFit
 from .._linalg import eigh, spd_solve
-from .screen import rival_basin, screen_grid, second_rival
+from .screen import flat_rival, rival_basin, screen_grid, second_rival, valley_points
 from .status import _information, _status
 
 
@@ -79,6 +79,8 @@ class FastFit(NamedTuple):
     rotated_start: jax.Array | None = None  # (k,) the mode with e -> -e (flat)
     second_gap: jax.Array | None = None  # f at the screen's second rival grid point minus f at the mode (inf: none)
     second_start: jax.Array | None = None  # (k,) that point with the mode's other parameters (flat)
+    valley_gap: jax.Array | None = None  # f at the flattest direction's rival point minus f at the mode (inf: none)
+    valley_start: jax.Array | None = None  # (k,) that point with the mode's other parameters (flat)
 
 
 class _LMState(NamedTuple):
@@ -346,13 +348,20 @@ def _fit_one_fast(image, noise_sigma, x_start, plan: FastPlan, *, model, kwargs,
     f_grid = jax.vmap(f_screen)(t_grid)
     e_hat = theta_flat[offset : offset + dim]
     f_mode = f_screen(theta_flat)
+    h_ee = at.curv[offset : offset + dim, offset : offset + dim]
     rival = rival_basin(f_grid, f_mode, e_hat, grid)
-    second = second_rival(f_grid, f_mode, e_hat, at.curv[offset : offset + dim, offset : offset + dim], grid, rival)
+    second = second_rival(f_grid, f_mode, e_hat, h_ee, grid, rival)
+    # the valley probe: f along the mode's flattest direction, where a far basin can hide between the circles
+    v_points, v_inside = valley_points(e_hat, h_ee)
+    t_valley = jnp.tile(theta_flat, (v_points.shape[0], 1)).at[:, offset : offset + dim].set(v_points)
+    f_valley = jnp.where(v_inside, jax.vmap(f_screen)(t_valley), jnp.inf)
+    valley = flat_rival(f_valley, f_mode, e_hat, h_ee, v_points)
     rotated = theta_flat.at[offset : offset + dim].set(-e_hat)  # the 90° rotation, the likeliest confusion
     f_rot = f_screen(rotated)
     gap_rot = jnp.where(jnp.isfinite(f_rot), f_rot - f_mode, jnp.inf)
     return FastFit(fit, extra, rival.gap, theta_flat.at[offset : offset + dim].set(rival.point), gap_rot, rotated,
-                   second.gap, theta_flat.at[offset : offset + dim].set(second.point))
+                   second.gap, theta_flat.at[offset : offset + dim].set(second.point),
+                   valley.gap, theta_flat.at[offset : offset + dim].set(valley.point))
 
 
 def _fast_path_refusal(model, kwargs, image, noise_sigma, key) -> str | None:

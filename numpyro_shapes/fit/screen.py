@@ -40,6 +40,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from .._linalg import eigh
+
 #: Radii of the screen's polar grid of ellipticities (with the round galaxy at its centre).
 SCREEN_RADII = (0.35, 0.6, 0.8, 0.92)
 
@@ -63,6 +65,14 @@ SCREEN_FLAT = 0.3
 
 #: The largest rise of rule 3's grid point above the mode.
 SCREEN_FLAT_RISE = 1.0
+
+#: Steps along the mode's flattest direction (the eigenvector of $H_{ee}$'s least eigenvalue)
+#: at which the screen also evaluates the objective (:func:`valley_points`): a basin at the end
+#: of a long, flat valley lies between the grid's circles, where no grid point sees it.
+SCREEN_VALLEY_STEPS = (-0.4, -0.2, 0.2, 0.4)
+
+#: Valley points at or beyond this ellipticity are left out (``inf``): the edge of the support.
+SCREEN_VALLEY_EDGE = 0.99
 
 #: The mode's 90° rotation, $-\hat e$ (the orientation a small, noisy galaxy is most often
 #: confused with), gets a second fit of its own where its objective is within this of the
@@ -215,15 +225,72 @@ def second_rival(f_grid: jax.Array, f_mode: jax.Array, e_mode: jax.Array, curvat
     step = points - e_mode
     dist = jnp.linalg.norm(step, axis=-1)
     rise = f - f_mode
-    q = 0.5 * jnp.einsum("ji,ik,jk->j", step, curvature, step)
-    flat_point = (dist > radius / 3) & (q > 0) & (rise < flat * q) & (rise < flat_rise)
-    ratio = jnp.where(flat_point, rise / jnp.where(q > 0, q, 1.0), jnp.inf)
-    i = jnp.argmin(ratio)
+    flat3 = flat_rival(f_grid, f_mode, e_mode, curvature, points, radius=radius, flat=flat, flat_rise=flat_rise)
     towards = first.point - e_mode
     opposite = (step @ towards < 0) & jnp.isfinite(first.gap)
     other = jnp.where((dist > radius) & opposite & (rise < near), f, jnp.inf)
     k = jnp.argmin(other)
     use_other = jnp.isfinite(other[k])
-    found = use_other | jnp.isfinite(ratio[i])
-    j = jnp.where(use_other, k, i)
-    return ScreenResult(jnp.where(found, rise[j], jnp.inf), jnp.where(found, points[j], e_mode))
+    return ScreenResult(jnp.where(use_other, rise[k], flat3.gap), jnp.where(use_other, points[k], flat3.point))
+
+
+def flat_rival(f_points: jax.Array, f_mode: jax.Array, e_mode: jax.Array, curvature: jax.Array, points: jax.Array,
+               radius: float = SCREEN_RADIUS, flat: float = SCREEN_FLAT, flat_rise: float = SCREEN_FLAT_RISE) -> ScreenResult:
+    r"""Rule (3) of :func:`second_rival` over any set of points: of the points $e_j$ farther than
+    ``radius / 3`` from $\hat e$ whose rise $\Delta_j = f(e_j) - f(\hat e)$ is below
+    ``flat_rise`` and below ``flat`` times $q_j = \tfrac12 (e_j - \hat e)^\top H_{ee} (e_j - \hat e)$,
+    the one of least ratio $\Delta_j / q_j$.
+
+    Args:
+        f_points: ``(m,)`` the objective at ``points`` (non-finite values count as ``+inf``).
+        f_mode: the objective at the mode.
+        e_mode: ``(d,)`` the mode's ellipticity.
+        curvature: ``(d, d)`` $H_{ee}$ at the mode.
+        points: ``(m, d)`` the ellipticities.
+        radius: as for :func:`rival_basin`.
+        flat: the ratio $\Delta_j / q_j$ under which a point qualifies.
+        flat_rise: the rise $\Delta_j$ under which a point qualifies.
+
+    Returns:
+        ScreenResult: the rise at the point chosen (``inf`` if none qualifies) and that point
+        (the mode's ellipticity where none does).
+    """
+    f = jnp.where(jnp.isfinite(f_points), f_points, jnp.inf)
+    points = jnp.asarray(points)
+    step = points - e_mode
+    dist = jnp.linalg.norm(step, axis=-1)
+    rise = f - f_mode
+    q = 0.5 * jnp.einsum("ji,ik,jk->j", step, curvature, step)
+    flat_point = (dist > radius / 3) & (q > 0) & (rise < flat * q) & (rise < flat_rise)
+    ratio = jnp.where(flat_point, rise / jnp.where(q > 0, q, 1.0), jnp.inf)
+    i = jnp.argmin(ratio)
+    found = jnp.isfinite(ratio[i])
+    return ScreenResult(jnp.where(found, rise[i], jnp.inf), jnp.where(found, points[i], e_mode))
+
+
+def valley_points(e_mode: jax.Array, curvature: jax.Array, steps: tuple = SCREEN_VALLEY_STEPS,
+                  edge: float = SCREEN_VALLEY_EDGE) -> tuple[jax.Array, jax.Array]:
+    r"""Points along the mode's flattest direction, $e_s = \hat e + s\,v_\mathrm{min}$.
+
+    $v_\mathrm{min}$ is the unit eigenvector of the least eigenvalue of $H_{ee}$ (the
+    ellipticity block of $-\nabla^2 \log p$ at the mode): the direction in which the mode's
+    basin is widest. Where it is much flatter than the other (at S/N 10 the eigenvalues can
+    differ tenfold), a second basin at its far end lies between the grid's circles; the
+    objective at these points, judged by :func:`flat_rival`, finds it.
+
+    Args:
+        e_mode: ``(d,)`` the mode's ellipticity.
+        curvature: ``(d, d)`` $H_{ee}$ at the mode.
+        steps: the signed distances $s$ along $v_\mathrm{min}$.
+        edge: points with $\lvert e_s\rvert \ge$ ``edge`` are marked outside.
+
+    Returns:
+        ``(points, inside)``: ``(len(steps), d)`` ellipticities and a ``(len(steps),)`` mask of
+        those inside ``edge`` (with a finite direction).
+    """
+    w, v = eigh(curvature)
+    v_min = v[:, jnp.argmin(w)]
+    s = jnp.asarray(steps, e_mode.dtype)
+    points = e_mode + s[:, None] * v_min
+    inside = (jnp.linalg.norm(points, axis=-1) < edge) & jnp.all(jnp.isfinite(points), axis=-1)
+    return jnp.where(inside[:, None], points, e_mode), inside
