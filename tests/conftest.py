@@ -217,6 +217,16 @@ def tiny_reproduction(tmp_path_factory):
 
 
 @pytest.fixture
+def no_continuation(monkeypatch):
+    """The fast path without its continuation pass (``fit.api._continue_unfinished``, the rows
+    the full pass leaves at ``MAX_ITERATIONS`` fitted on from their last iterate): for the tests
+    of the robust fallback and of the passes before it, whose rows it would otherwise finish."""
+    from numpyro_shapes.fit import api
+
+    monkeypatch.setattr(api, "_continue_unfinished", lambda out, rows, *args, **kwargs: (out, rows))
+
+
+@pytest.fixture
 def optimised_xla(monkeypatch):
     """The package's programs compiled at XLA's default LLVM optimisation level (3) in this test,
     not the run's ``TEST_OPT_LEVEL``: for the tests whose time goes into running compiled

@@ -282,10 +282,11 @@ def test_correct_flags_failed_fits(key):
     np.testing.assert_allclose(cor2.noise[2], t2.first_order, rtol=1e-12)
 
 
-def test_fit_and_correct_is_fit_map_then_correct(key):
+def test_fit_and_correct_is_fit_map_then_correct(key, no_continuation):
     """One pass gives the two calls' fits and first-order corrections: fast rows (terms from the
     fit's own derivatives), rows refitted by the robust fallback, a flagged NaN stamp, and
-    ``method="robust"`` (which is the two calls)."""
+    ``method="robust"`` (which is the two calls). Without the continuation pass, which would
+    finish the rows meant for the fallback."""
     from numpyro_shapes import sims
     from numpyro_shapes.bias import _first_order_at_mode, fit_and_correct
     from numpyro_shapes.fit import _fit_with, fit_map

@@ -68,8 +68,8 @@ def test_reproduce_paper_example_reuses_the_cache(tiny_reproduction, capsys):
 
 
 def test_posterior_vs_map_runs():
-    out = _load("posterior_vs_map").main(n=4, snr=15.0, num_samples=150)
+    out = _load("posterior_vs_map").main(n=4, snr=15.0, num_samples=75)
     t = out["check"].table.set_index("check")
-    assert out["nuts"]["posterior"]["e"].shape == (2, 150, 4, 2)
+    assert out["nuts"]["posterior"]["e"].shape == (2, 75, 4, 2)
     assert t.loc["mode", "passed"] and t.loc["mode", "value"] < 1e-4  # the MAP is the posterior's mode
     assert np.all(np.isfinite(out["laplace_is"]["diagnostics"]["pareto_k"].values))

@@ -290,6 +290,37 @@ def test_adaptive_moments_recover_a_gaussian(e, r):
     np.testing.assert_allclose(m.centroid, [0.3, -0.2], atol=tol)
 
 
+def test_continuation_finishes_the_rows_the_full_pass_leaves(monkeypatch):
+    """nu=10 MLE: the rows the full pass leaves at MAX_ITERATIONS are fitted on once from their
+    last iterate (twice the iterations, CONTINUE_EXACT of them exact) before anything goes to the
+    robust fallback. They come back converged, at the modes a long fast fit reaches, with
+    n_iter = 2 x iterations; every other row is untouched; and the pass is the screen's second
+    fits' compiled program (its settings differ only in the plan, an argument)."""
+    from numpyro_shapes.fit import api
+    from numpyro_shapes.fit.fast import FastSettings, split_plan
+
+    n = 64
+    st = sims.noisy_stamps(jax.random.PRNGKey(11), jnp.tile(E_REF, (n, 1)), snr=10.0)
+    kw = dict(noise_sigma=st.noise_sigma, peak=1.0, method="fast", fallback=False, screen_gap=None, quick=None)
+    cont = fit_map(galaxy_model, st.image, **kw)
+    longer = fit_map(galaxy_model, st.image, iterations=60, exact_steps=40, **kw)
+    with monkeypatch.context() as m:
+        m.setattr(api, "_continue_unfinished", lambda out, rows, *a, **k: (out, rows))
+        cut = fit_map(galaxy_model, st.image, **kw)
+    left = np.flatnonzero(np.asarray(cut.status) == FitStatus.MAX_ITERATIONS)
+    assert left.size >= 3, cut.status_counts()
+    done = left[np.asarray(cont.converged)[left]]
+    assert done.size >= 0.8 * left.size, (left.size, done.size)
+    assert np.all(np.asarray(cont.n_iter)[left] == 16) and np.all(np.asarray(cut.n_iter)[left] == 8)
+    np.testing.assert_allclose(np.asarray(cont.flat)[done], np.asarray(longer.flat)[done], atol=1e-7)
+    assert np.all(np.asarray(longer.converged)[done])
+    rest = np.setdiff1d(np.arange(n), left)
+    np.testing.assert_array_equal(np.asarray(cont.flat)[rest], np.asarray(cut.flat)[rest])
+    fast = FastSettings(key=jax.random.PRNGKey(0), iterations=8, tol=1e-16, boundary=1e-3, exact_steps=3)
+    a, b = split_plan(api._continue_settings(fast)), split_plan(api._rival_settings(fast))
+    assert a[:2] == b[:2] and int(a[2].exact_steps) == api.CONTINUE_EXACT != int(b[2].exact_steps)
+
+
 def test_adaptive_moments_suppress_the_noise_of_small_stamps():
     """Paper stamps at S/N 20: the unweighted moments' size is dominated by the noise of the
     whole stamp; the weighted one is within a few percent of r (mean over 400 stamps, its
@@ -306,10 +337,11 @@ def test_adaptive_moments_suppress_the_noise_of_small_stamps():
     np.testing.assert_array_equal(blank.centroid, [0.0, 0.0])
 
 
-def test_quick_pass_refits_what_it_leaves_unconverged():
+def test_quick_pass_refits_what_it_leaves_unconverged(no_continuation):
     """quick=(4, 2) leaves some nu=10 MAP stamps unconverged; exactly those are refitted with the
     full schedule (n_iter = 8) and equal the single-pass fit there, and the rest are converged by
-    the same test (lambda^2 < tol) and agree with the single pass to that tolerance."""
+    the same test (lambda^2 < tol) and agree with the single pass to that tolerance. (Without
+    the continuation pass, which fits on whatever the full schedule leaves.)"""
     from numpyro_shapes import fit as fit_mod
 
     n = 64
@@ -455,10 +487,11 @@ def test_bad_and_extreme_inputs_give_flags_or_typed_errors(key):
 # --------------------------------------------------------------------------------------
 
 
-def test_fast_path_fallback_refits_the_failures_with_the_robust_path():
+def test_fast_path_fallback_refits_the_failures_with_the_robust_path(no_continuation):
     """nu=10 MLE: stamps the fast path leaves unconverged are refitted robustly, so the
     statuses with fallback equal the robust path's and no galaxy is lost or reordered (without
-    the global-mode screen, which would also screen the robust modes: tests/test_global_mode.py)."""
+    the global-mode screen, which would also screen the robust modes: tests/test_global_mode.py,
+    and without the continuation pass, which would finish most of them first)."""
     n = 60
     st = sims.noisy_stamps(jax.random.PRNGKey(11), jnp.tile(E_REF, (n, 1)), snr=10.0)
     kw = dict(noise_sigma=st.noise_sigma, flux=FLUX, free="e1", iterations=3, exact_steps=1, screen_gap=None)

@@ -239,13 +239,14 @@ def test_the_valley_probe_finds_the_mode_at_the_end_of_a_flat_valley(monkeypatch
     np.testing.assert_allclose(np.asarray(old.params["e"][0]), [0.35491, -0.34563], atol=1e-4)
 
 
-def test_the_rotated_mode_gets_a_fit_of_its_own(monkeypatch, stamps_202):
+def test_the_rotated_mode_gets_a_fit_of_its_own(monkeypatch, stamps_202, no_continuation):
     """Stamp 70966 of ``bench_global.py``'s 10^5 (fixed e, MLE, S/N 10, seed 202): the global
     mode is the fitted one's 90° rotation, log density 0.092 higher, and the grid's rival start
     (a gap 0.134 against the rotation's 0.136) leads back to the fitted mode. The second fit
     from -e finds it; with that fit switched off (``SCREEN_ROTATED_NEAR`` = -inf) the fast path
     stops at the secondary mode and calls it CONVERGED (the case the 10^5 run counted). The
-    screen's second rival (rule 3) finds it too, so it is switched off here throughout."""
+    screen's second rival (rule 3) finds it too, and so does the continuation pass (the full
+    pass leaves this stamp unfinished), so both are switched off here throughout."""
     import numpyro_shapes.fit.api as api
 
     first_only = api._resolve_rival
@@ -296,10 +297,11 @@ def test_screen_gap_must_be_a_non_negative_number(bad):
         fit_map(galaxy_model, np.zeros((10, 10)), noise_sigma=1.0, peak=1.0, method="fast", screen_gap=bad)
 
 
-def test_the_robust_fallback_modes_are_screened_too():
+def test_the_robust_fallback_modes_are_screened_too(no_continuation):
     """A stamp (prior-drawn e, S/N 10, MLE) the fast passes leave unconverged and the robust
     path fits to a secondary maximum: the fallback's mode is screened like the fast path's, and
-    the global one (higher by ~0.08 in log density, e ≈ (-0.59, 0.18)) is returned."""
+    the global one (higher by ~0.08 in log density, e ≈ (-0.59, 0.18)) is returned. (Without the
+    continuation pass, which would finish this stamp itself.)"""
     key_e, key_n = jax.random.split(jax.random.PRNGKey(202))
     st = sims.noisy_stamps(key_n, sims.population(key_e, 5000, 0.3), snr=10)
     image, sigma = np.asarray(st.image[1825]), float(st.noise_sigma)
@@ -313,7 +315,7 @@ def test_the_robust_fallback_modes_are_screened_too():
     assert np.linalg.norm(np.asarray(fit.params["e"][0]) - np.asarray(robust.params["e"][0])) > 0.3
 
 
-def test_fit_and_correct_with_the_screen_is_fit_map_then_correct():
+def test_fit_and_correct_with_the_screen_is_fit_map_then_correct(no_continuation):
     """Rows the screen refits from a rival start, and fallback rows it screens, come back as the
     fast path's rows: their fused first-order terms are those ``correct`` computes at the mode."""
     from numpyro_shapes import correct, fit_and_correct

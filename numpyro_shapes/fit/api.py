@@ -391,6 +391,8 @@ def _fit_map(at_mode, model, images, noise_sigma, model_kwargs, opts: FitOptions
             rows = rows[np.asarray(got.fit.status) != FitStatus.CONVERGED]
             if not rows.size:
                 break
+        out, rows = _continue_unfinished(out, rows, fast, host_images, host_sig if per_gal else sig, per_gal, model, model_kwargs,
+                                         refit_bs, level)
         if screen is not None:
             out, unresolved = _resolve_rivals(out, spec, fast, screen_gap, host_images, host_sig if per_gal else sig, per_gal,
                                               model, model_kwargs, refit_bs, level)
@@ -434,6 +436,46 @@ def _flag_low_information(out, spec):
     return out._replace(status=jnp.asarray(status, dtype=jnp.int32))
 
 
+def _continue_unfinished(out: FastFit, rows: np.ndarray, fast: FastSettings, images: np.ndarray, sig, per_gal: bool,
+                         model: Callable, model_kwargs: dict, batch_size: int, opt_level: int | None = None) -> tuple[FastFit, np.ndarray]:
+    """The rows the fast passes left at ``MAX_ITERATIONS``, fitted on from their last iterate once
+    (:func:`_continue_settings`: twice the iterations, :data:`CONTINUE_EXACT` of them exact,
+    judged, screened) before anything goes to the robust fallback. At S/N 10 the full pass
+    leaves about 7% of the paper's stamps short of the convergence test ($\lambda^2 < $ ``tol``),
+    most of them a small step from the mode (an exact step takes the residual term's second
+    derivatives of the mean from the coarse renderer, so near the mode it converges linearly,
+    and three of them can fall short), and a pass with more exact steps finishes nearly all of
+    them at a small fraction of the robust path's cost per galaxy (``docs/performance.md``).
+
+    Returns:
+        ``(out, rows)``: the updated result and the rows still unconverged (``rows`` itself where
+        none was at ``MAX_ITERATIONS``)."""
+    if not rows.size:
+        return out, rows
+    status = np.asarray(out.fit.status)[rows]
+    flat = np.asarray(out.fit.flat)[rows]
+    go = rows[(status == FitStatus.MAX_ITERATIONS) & np.all(np.isfinite(flat), axis=1)]
+    if not go.size:
+        return out, rows
+    got = _fit_from(np.asarray(out.fit.flat)[go], go, fast, images, sig, per_gal, model, model_kwargs, batch_size, opt_level,
+                    settings=_continue_settings(fast))
+    out = _set_rows(out, go, got)
+    return out, rows[np.asarray(out.fit.status)[rows] != FitStatus.CONVERGED]
+
+
+#: Exact steps (the model's own curvature, no coarse renderer) of :func:`_continue_unfinished`'s
+#: pass, of its ``2 * iterations``: a row still moving after the full pass is close to its mode,
+#: where the coarse Gauss-Newton steps no longer help and the exact ones converge quadratically.
+CONTINUE_EXACT = 8
+
+
+def _continue_settings(fast: FastSettings) -> FastSettings:
+    """The pass of :func:`_continue_unfinished`: :func:`_rival_settings` with :data:`CONTINUE_EXACT`
+    of its steps exact (fewer than all: a pass whose first step is exact is another program)."""
+    rival = _rival_settings(fast)
+    return rival._replace(exact_steps=min(max(int(rival.exact_steps), CONTINUE_EXACT), int(rival.iterations) - 1))
+
+
 def _rival_settings(fast: FastSettings) -> FastSettings:
     """The pass of a fit from a given start: the full fast pass with twice its iterations (from a
     far start a fit needs more steps than from the moments), judged."""
@@ -468,12 +510,15 @@ def _screen_fallback(out, extra, again, redo, fast_rows, spec, fast: FastSetting
 
 
 def _fit_from(starts: np.ndarray, rows: np.ndarray, fast: FastSettings, images: np.ndarray, sig, per_gal: bool,
-              model: Callable, model_kwargs: dict, batch_size: int, opt_level: int | None = None) -> FastFit:
+              model: Callable, model_kwargs: dict, batch_size: int, opt_level: int | None = None,
+              settings: FastSettings | None = None) -> FastFit:
     """Fast fits of ``images[rows]`` started at ``starts`` (``(len(rows), k)``, the model's
-    parameters, flat) with the screen's second-fit settings (:func:`_rival_settings`), in
-    fixed-length chunks: one compilation for any count of rows."""
+    parameters, flat) with the screen's second-fit settings (:func:`_rival_settings`, or
+    ``settings``: the same compiled program wherever they differ only in the plan's step
+    counts), in fixed-length chunks: one compilation for any count of rows."""
     sub = sig[rows] if per_gal else sig
-    return _run_chunks(_runner(model, take_kwargs(model_kwargs, rows), _rival_settings(fast), per_gal, opt_level), images[rows], sub, per_gal,
+    settings = _rival_settings(fast) if settings is None else settings
+    return _run_chunks(_runner(model, take_kwargs(model_kwargs, rows), settings, per_gal, opt_level), images[rows], sub, per_gal,
                        batch_size, exact=True, rows=(starts,))
 
 
