@@ -438,7 +438,7 @@ def _flag_low_information(out, spec):
 
 def _continue_unfinished(out: FastFit, rows: np.ndarray, fast: FastSettings, images: np.ndarray, sig, per_gal: bool,
                          model: Callable, model_kwargs: dict, batch_size: int, opt_level: int | None = None) -> tuple[FastFit, np.ndarray]:
-    """The rows the fast passes left at ``MAX_ITERATIONS``, fitted on from their last iterate once
+    r"""The rows the fast passes left at ``MAX_ITERATIONS``, fitted on from their last iterate once
     (:func:`_continue_settings`: twice the iterations, :data:`CONTINUE_EXACT` of them exact,
     judged, screened) before anything goes to the robust fallback. At S/N 10 the full pass
     leaves about 7% of the paper's stamps short of the convergence test ($\lambda^2 < $ ``tol``),
