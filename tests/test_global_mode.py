@@ -10,8 +10,8 @@ import pytest
 
 from numpyro_shapes import FitStatus, UniformDisk, fit_map, galaxy_model, sims
 from numpyro_shapes.errors import ShapesValueError
-from numpyro_shapes.fit import (SCREEN_FLAT, SCREEN_FLAT_RISE, SCREEN_NEAR, SCREEN_RADIUS, SCREEN_VALLEY_STEPS, flat_rival, rival_basin,
-                                screen_grid, second_rival, valley_points)
+from numpyro_shapes.fit import (SCREEN_FLAT, SCREEN_FLAT_RISE, SCREEN_NEAR, SCREEN_RADIUS, SCREEN_VALLEY_STEPS, SCREEN_VALLEY_WIDE,
+                                flat_rival, rival_basin, screen_grid, second_rival, valley_points, valley_rival)
 
 pytestmark = pytest.mark.xdist_group("fast_fits")
 
@@ -237,6 +237,84 @@ def test_the_valley_probe_finds_the_mode_at_the_end_of_a_flat_valley(monkeypatch
     old = fit_map(galaxy_model, image, noise_sigma=sigma, peak=1.0)
     assert old.status_names() == ["CONVERGED"]
     np.testing.assert_allclose(np.asarray(old.params["e"][0]), [0.35491, -0.34563], atol=1e-4)
+
+
+def test_valley_rival_sends_a_wide_mode_to_the_far_end_of_its_flatter_side():
+    """Where rule 3 finds no valley point, a mode whose least curvature eigenvalue is below
+    SCREEN_VALLEY_WIDE still gets a start: the farthest point inside the support on the side of
+    least rise over prediction; a narrower mode gets none, rule 3's point wins where there is
+    one, and a far point beyond the edge gives way to the nearer one on that side."""
+    mode = np.array([0.35, -0.35])
+    rot = np.array([[np.cos(0.6), -np.sin(0.6)], [np.sin(0.6), np.cos(0.6)]])
+    steps = np.asarray(SCREEN_VALLEY_STEPS)
+
+    def case(lam_min, ratios, mode=mode):
+        h = rot @ np.diag([40.0, lam_min]) @ rot.T
+        pts, inside = valley_points(jnp.asarray(mode), jnp.asarray(h))
+        q = 0.5 * steps**2 * lam_min
+        f = np.where(np.asarray(inside), np.asarray(ratios) * q, np.inf)
+        return valley_rival(jnp.asarray(f), 0.0, jnp.asarray(mode), jnp.asarray(h), pts, inside), np.asarray(pts), f
+
+    ratios = [0.7, 0.5, 2.0, 2.5]  # steeper than rule 3 everywhere; flatter towards s < 0
+    res, pts, f = case(0.8 * SCREEN_VALLEY_WIDE, ratios)
+    np.testing.assert_allclose(res.point, pts[0], atol=1e-12)  # s = -0.4, the far end of the flatter side
+    np.testing.assert_allclose(res.gap, f[0])
+    assert np.isinf(case(1.2 * SCREEN_VALLEY_WIDE, ratios)[0].gap)  # not wide: no start
+    flat = case(0.8 * SCREEN_VALLEY_WIDE, [0.7, 0.5, 0.9 * SCREEN_FLAT, 2.5])  # rule 3 qualifies at s = +0.2
+    np.testing.assert_allclose(flat[0].point, flat[1][2], atol=1e-12)
+    # at the edge: the mode near |e| = 0.99 along v_min's negative side keeps only s = -0.2 there
+    v = np.asarray(case(0.8 * SCREEN_VALLEY_WIDE, ratios)[1][1]) - mode
+    edge_mode = 0.7 * v / np.linalg.norm(v)
+    res, pts, f = case(0.8 * SCREEN_VALLEY_WIDE, ratios, mode=edge_mode)
+    assert np.isinf(f[0]) and np.isfinite(f[1])
+    np.testing.assert_allclose(res.point, pts[1], atol=1e-12)
+
+
+def test_a_wide_mode_gets_a_second_fit_from_its_valley_end(monkeypatch):
+    """Stamp 94762 of ``bench_global.py``'s 10^5 (fixed e, MLE, S/N 10, seed 606), the one stamp
+    left ``CONVERGED`` at a secondary mode with rule 3 alone over the valley points (3e-4 below
+    the independent search's global mode, 0.38 away, ``global_1e5_fixed_mle2_seed606.json``):
+    the fitted mode's curvature has eigenvalues 3.2 and 36, and its valley bends 10° away from
+    the flattest direction, so the straight-line points rise by 0.47 and 0.74 of their quadratic
+    prediction, above SCREEN_FLAT. As a wide mode it gets a fit from the valley's far end, which
+    finds the global mode; without the valley round the fit stays at the secondary mode, where
+    rule 3 alone finds no start and ``valley_rival`` does."""
+    from numpyro.infer.util import log_density
+
+    _, key_n = jax.random.split(jax.random.PRNGKey(606))
+    st = sims.noisy_stamps(key_n, jnp.tile(jnp.array([0.3, 0.0]), (100_000, 1)), snr=10)
+    image, sigma = np.asarray(st.image[94762]), float(st.noise_sigma)
+    fit = fit_map(galaxy_model, image, noise_sigma=sigma, peak=1.0)
+    assert fit.status_names() == ["CONVERGED"]
+    np.testing.assert_allclose(np.asarray(fit.params["e"][0]), [0.66668, -0.19062], atol=1e-4)
+    np.testing.assert_allclose(np.asarray(fit.log_density), [58.011950], atol=1e-5)
+    from numpyro_shapes.fit import api
+
+    orig = api._resolve_rival
+
+    def no_valley(out, *args, which="rival", **kw):
+        return (out, np.zeros(0, np.int64)) if which == "valley" else orig(out, *args, which=which, **kw)
+
+    monkeypatch.setattr(api, "_resolve_rival", no_valley)
+    old = fit_map(galaxy_model, image, noise_sigma=sigma, peak=1.0)
+    assert old.status_names() == ["CONVERGED"]
+    e_old = np.asarray(old.params["e"][0])
+    np.testing.assert_allclose(e_old, [0.37348, -0.43822], atol=1e-4)
+    assert float(old.log_density[0]) < float(fit.log_density[0]) - 1e-4
+
+    def f(e):  # the fit's objective, -log p, with every other argument fixed
+        return -log_density(galaxy_model, (), dict(image=jnp.asarray(image), noise_sigma=sigma, peak=1.0), {"e": e})[0]
+
+    h = jax.hessian(f)(jnp.asarray(e_old))
+    assert float(jnp.min(jnp.linalg.eigvalsh(h))) < SCREEN_VALLEY_WIDE
+    pts, inside = valley_points(jnp.asarray(e_old), h)
+    f_pts = jnp.where(inside, jax.vmap(f)(pts), jnp.inf)
+    assert np.isinf(flat_rival(f_pts, f(jnp.asarray(e_old)), jnp.asarray(e_old), h, pts).gap)
+    start = valley_rival(f_pts, f(jnp.asarray(e_old)), jnp.asarray(e_old), h, pts, inside)
+    assert np.isfinite(start.gap)
+    far = np.abs(np.asarray(SCREEN_VALLEY_STEPS)) == max(np.abs(SCREEN_VALLEY_STEPS))
+    assert any(np.allclose(start.point, p, atol=1e-12) for p in np.asarray(pts)[far])  # a far end of the valley,
+    assert np.linalg.norm(np.asarray(start.point) - np.asarray(fit.params["e"][0])) < 0.1  # the one beside the global mode
 
 
 def test_the_rotated_mode_gets_a_fit_of_its_own(monkeypatch, stamps_202, no_continuation):

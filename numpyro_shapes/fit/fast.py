@@ -19,7 +19,7 @@ from .._xla import jit
 from .problem import _candidates, _flat_inverse, _latent_sites, gaussian_observation
 from .results import ELLIPTICITY_SITES, FitStatus, GalaxyFit
 from .._linalg import eigh, spd_solve
-from .screen import flat_rival, rival_basin, screen_grid, second_rival, valley_points
+from .screen import rival_basin, screen_grid, second_rival, valley_points, valley_rival
 from .status import _information, _status
 
 
@@ -355,7 +355,7 @@ def _fit_one_fast(image, noise_sigma, x_start, plan: FastPlan, *, model, kwargs,
     v_points, v_inside = valley_points(e_hat, h_ee)
     t_valley = jnp.tile(theta_flat, (v_points.shape[0], 1)).at[:, offset : offset + dim].set(v_points)
     f_valley = jnp.where(v_inside, jax.vmap(f_screen)(t_valley), jnp.inf)
-    valley = flat_rival(f_valley, f_mode, e_hat, h_ee, v_points)
+    valley = valley_rival(f_valley, f_mode, e_hat, h_ee, v_points, v_inside)
     rotated = theta_flat.at[offset : offset + dim].set(-e_hat)  # the 90° rotation, the likeliest confusion
     f_rot = f_screen(rotated)
     gap_rot = jnp.where(jnp.isfinite(f_rot), f_rot - f_mode, jnp.inf)

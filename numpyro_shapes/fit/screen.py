@@ -20,7 +20,10 @@ grid point where $f$ rises far less than the mode's own curvature predicts (insi
 the far side of the mode from the first start. Beside the grid, the mode's 90°
 rotation $-\hat e$ gets a second fit of its own where $f(-\hat e) - f(\hat e)$ is below
 :data:`SCREEN_ROTATED_NEAR`: the orientation a small galaxy is most often confused with, which a
-grid rival can edge out by a hundredth of a unit and miss.
+grid rival can edge out by a hundredth of a unit and miss. And four points along the mode's
+flattest direction (:func:`valley_points`, judged by :func:`valley_rival`) look for a basin at
+the far end of a long valley, between the grid's circles; a mode whose least curvature is below
+:data:`SCREEN_VALLEY_WIDE` (a wide one) gets a fit from that end whatever they show.
 
 Why a local minimum on the grid, not any low grid value: at S/N 10 the likelihood is broad, and
 a fifth of the galaxies have grid points a third of the unit disk away from the mode within one
@@ -73,6 +76,12 @@ SCREEN_VALLEY_STEPS = (-0.4, -0.2, 0.2, 0.4)
 
 #: Valley points at or beyond this ellipticity are left out (``inf``): the edge of the support.
 SCREEN_VALLEY_EDGE = 0.99
+
+#: A mode whose least curvature eigenvalue (of $H_{ee}$) is below this is *wide*: its Laplace
+#: standard deviation along the flattest direction, $\lambda_\mathrm{min}^{-1/2}$, exceeds 0.45,
+#: so the quadratic model says nothing about the far end of its valley, and the valley's far
+#: point on its flatter side gets a second fit whatever its rise (:func:`valley_rival`).
+SCREEN_VALLEY_WIDE = 5.0
 
 #: The mode's 90° rotation, $-\hat e$ (the orientation a small, noisy galaxy is most often
 #: confused with), gets a second fit of its own where its objective is within this of the
@@ -266,6 +275,48 @@ def flat_rival(f_points: jax.Array, f_mode: jax.Array, e_mode: jax.Array, curvat
     i = jnp.argmin(ratio)
     found = jnp.isfinite(ratio[i])
     return ScreenResult(jnp.where(found, rise[i], jnp.inf), jnp.where(found, points[i], e_mode))
+
+
+def valley_rival(f_points: jax.Array, f_mode: jax.Array, e_mode: jax.Array, curvature: jax.Array, points: jax.Array,
+                 inside: jax.Array, steps: tuple = SCREEN_VALLEY_STEPS, wide: float = SCREEN_VALLEY_WIDE) -> ScreenResult:
+    r"""The valley probe's start: rule 3 (:func:`flat_rival`) over the :func:`valley_points`, and
+    for a *wide* mode (least eigenvalue $\lambda_\mathrm{min}$ of $H_{ee}$ below ``wide``) where
+    rule 3 finds nothing, the farthest valley point inside the support on the valley's flatter
+    side: the side of the point of least ratio $\Delta_s / q_s$ (rise over the quadratic
+    prediction $q_s = \tfrac12 s^2 \lambda_\mathrm{min}$).
+
+    A valley that bends away from $v_\mathrm{min}$ leaves its straight-line points on its
+    stiff wall: at S/N 10 a second mode 0.38 away, 10° off $v_\mathrm{min}$, with a barrier of
+    0.026 between, showed rises of 0.47 and 0.74 of $q_s$ on the straight line (stamp 94762 of
+    ``bench_global.py``'s seed 606), above rule 3's :data:`SCREEN_FLAT`. A fit started at the
+    far point follows the valley wherever it bends; it costs a second fit for the few modes as
+    wide as that (0.7% of the paper's S/N-10 MLE stamps, 0.1% of the MAP's, ``docs/api/fit.md``).
+
+    Args:
+        f_points: ``(m,)`` the objective at ``points`` (non-finite values count as ``+inf``).
+        f_mode: the objective at the mode.
+        e_mode: ``(d,)`` the mode's ellipticity.
+        curvature: ``(d, d)`` $H_{ee}$ at the mode.
+        points: ``(m, d)`` the valley points ($\hat e + s\,v_\mathrm{min}$, ``steps`` order).
+        inside: ``(m,)`` which points lie inside the support (:func:`valley_points`).
+        steps: the signed distances $s$ of ``points``.
+        wide: the least eigenvalue under which a mode is wide.
+
+    Returns:
+        ScreenResult: rule 3's point and rise where it finds one; else, for a wide mode, the far
+        point and its rise; else ``inf`` and the mode.
+    """
+    flat = flat_rival(f_points, f_mode, e_mode, curvature, points)
+    f = jnp.where(inside & jnp.isfinite(f_points), f_points, jnp.inf)
+    s = jnp.asarray(steps, e_mode.dtype)
+    lam_min = jnp.min(eigh(curvature)[0])
+    q = 0.5 * s * s * lam_min
+    ratio = jnp.where(jnp.isfinite(f) & (q > 0), (f - f_mode) / jnp.where(q > 0, q, 1.0), jnp.inf)
+    side = jnp.sign(s[jnp.argmin(ratio)])
+    reach = jnp.where(jnp.isfinite(f) & (jnp.sign(s) == side), jnp.abs(s), -1.0)
+    j = jnp.argmax(reach)
+    use = ~jnp.isfinite(flat.gap) & (lam_min < wide) & jnp.isfinite(ratio[jnp.argmin(ratio)]) & (reach[j] > 0)
+    return ScreenResult(jnp.where(use, f[j] - f_mode, flat.gap), jnp.where(use, points[j], flat.point))
 
 
 def valley_points(e_mode: jax.Array, curvature: jax.Array, steps: tuple = SCREEN_VALLEY_STEPS,
