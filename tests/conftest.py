@@ -96,7 +96,10 @@ def _cpu_options_everywhere() -> None:
 
 #: ``NUMPYRO_SHAPES_TEST_COMPILE_PROFILE=<folder>``: each process of the run writes there, per
 #: test, the seconds JAX spent tracing, lowering and compiling (``jax.monitoring``'s duration
-#: events) beside the test's wall time: where a run's time goes, to decide what to share.
+#: events) beside the test's wall time: where a run's time goes, to decide what to share. With
+#: ``NUMPYRO_SHAPES_TEST_COMPILE_PROFILE_NAMES=1`` also each test's compilations and their
+#: seconds by program name (``jax_log_compiles`` on for the whole run: a test that asserts no
+#: compilation log, ``test_repeated_shear_posterior_compiles_nothing...``, then fails).
 _PROFILE_ENV = "NUMPYRO_SHAPES_TEST_COMPILE_PROFILE"
 _PROFILE_EVENTS = {"/jax/core/compile/jaxpr_trace_duration": "trace",
                    "/jax/core/compile/jaxpr_to_mlir_module_duration": "lower",
@@ -109,6 +112,9 @@ def _on_duration(event: str, secs: float, **_) -> None:
     if name and _profile["current"] is not None:
         row = _profile["rows"].setdefault(_profile["current"], {"trace": 0.0, "lower": 0.0, "compile": 0.0, "wall": 0.0})
         row[name] += secs
+        if name == "compile" and "program" in _profile:  # the _NAMES mode: seconds per program name
+            secs_by_name = _profile["name_secs"].setdefault(_profile["current"], {})
+            secs_by_name[_profile["program"]] = secs_by_name.get(_profile["program"], 0.0) + secs
 
 
 @pytest.hookimpl(hookwrapper=True)
@@ -128,8 +134,9 @@ def pytest_runtest_protocol(item, nextitem):
                         name = msg.split(" ")[1]
                         names = _profile["names"].setdefault(_profile["current"], {})
                         names[name] = names.get(name, 0) + 1
+                        _profile["program"] = name  # the backend compilation that follows is this one's
 
-            _profile["names"] = {}
+            _profile["names"], _profile["name_secs"], _profile["program"] = {}, {}, ""
             jax.config.update("jax_log_compiles", True)
             logging.getLogger("jax").addHandler(_Names())
     import time
@@ -152,6 +159,7 @@ def _write_profile(config) -> None:
         (Path(folder) / f"{worker}.json").write_text(json.dumps(_profile["rows"], indent=0))
         if "names" in _profile:
             (Path(folder) / f"{worker}.names.json").write_text(json.dumps(_profile["names"], indent=0))
+            (Path(folder) / f"{worker}.name_secs.json").write_text(json.dumps(_profile["name_secs"], indent=0))
 
 
 def pytest_unconfigure(config):

@@ -10,8 +10,9 @@ import pytest
 
 from numpyro_shapes import FitStatus, UniformDisk, fit_map, galaxy_model, sims
 from numpyro_shapes.errors import ShapesValueError
-from numpyro_shapes.fit import (SCREEN_FLAT, SCREEN_FLAT_RISE, SCREEN_NEAR, SCREEN_RADIUS, SCREEN_VALLEY_STEPS, SCREEN_VALLEY_WIDE,
-                                flat_rival, rival_basin, screen_grid, second_rival, valley_points, valley_rival)
+from numpyro_shapes.fit import (SCREEN_FLAT, SCREEN_FLAT_RISE, SCREEN_NEAR, SCREEN_RADIUS, SCREEN_RING_ANGLES, SCREEN_RING_NEAR,
+                                SCREEN_VALLEY_STEPS, SCREEN_VALLEY_WIDE, flat_rival, ring_points, ring_rival, rival_basin, screen_grid,
+                                second_rival, valley_points, valley_rival)
 
 pytestmark = pytest.mark.xdist_group("fast_fits")
 
@@ -212,28 +213,41 @@ def test_valley_points_follow_the_flattest_direction_and_flat_rival_judges_them(
     assert np.isinf(flat_rival(jnp.asarray(f), 0.0, jnp.asarray(mode), jnp.asarray(h), pts).gap)
 
 
+def _bench_stamps(seed: int, rows, prior_drawn: bool = False):
+    """Stamps ``rows`` of ``bench_global.py``'s 10^5-stamp run with ``seed`` (S/N 10; e fixed at
+    (0.3, 0) or drawn from the prior): their images and the noise sigma."""
+    key_e, key_n = jax.random.split(jax.random.PRNGKey(seed))
+    e = sims.population(key_e, 100_000, 0.3) if prior_drawn else jnp.tile(jnp.array([0.3, 0.0]), (100_000, 1))
+    st = sims.noisy_stamps(key_n, e, snr=10)
+    return np.asarray(st.image)[rows], float(st.noise_sigma)
+
+
+def _without_rounds(monkeypatch, *rounds):
+    """The fast path with the screen's second-fit ``rounds`` (``"valley"``, ``"ring"``, ...) off."""
+    from numpyro_shapes.fit import api
+
+    orig = api._resolve_rival
+
+    def fewer(out, *args, which="rival", **kw):
+        return (out, np.zeros(0, np.int64)) if which in rounds else orig(out, *args, which=which, **kw)
+
+    monkeypatch.setattr(api, "_resolve_rival", fewer)
+
+
 def test_the_valley_probe_finds_the_mode_at_the_end_of_a_flat_valley(monkeypatch):
     """Stamp 81937 of ``bench_global.py``'s 10^5 (fixed e, MLE, S/N 10, seed 404), the one stamp
     the grid's rounds left ``CONVERGED`` at a secondary mode (0.0084 below the independent
     search's global mode, ``benchmarks/results/global_1e5_fixed_mle2_seed404.json``): the
     fitted mode's curvature has eigenvalues 3.5 and 51, the global mode lies 0.36 away along
     the flat direction, and no grid point lies in that valley. The probe along the flattest
-    direction finds it; with that round switched off the fit stops at the secondary mode."""
-    _, key_n = jax.random.split(jax.random.PRNGKey(404))
-    st = sims.noisy_stamps(key_n, jnp.tile(jnp.array([0.3, 0.0]), (100_000, 1)), snr=10)
-    image, sigma = np.asarray(st.image[81937]), float(st.noise_sigma)
+    direction finds it (and so does the orientation ring); with both rounds switched off the fit
+    stops at the secondary mode."""
+    image, sigma = _bench_stamps(404, 81937)
     fit = fit_map(galaxy_model, image, noise_sigma=sigma, peak=1.0)
     assert fit.status_names() == ["CONVERGED"]
     np.testing.assert_allclose(np.asarray(fit.params["e"][0]), [0.56451, -0.05610], atol=1e-4)
     np.testing.assert_allclose(np.asarray(fit.log_density), [57.788314], atol=1e-5)
-    from numpyro_shapes.fit import api
-
-    orig = api._resolve_rival
-
-    def no_valley(out, *args, which="rival", **kw):
-        return (out, np.zeros(0, np.int64)) if which == "valley" else orig(out, *args, which=which, **kw)
-
-    monkeypatch.setattr(api, "_resolve_rival", no_valley)
+    _without_rounds(monkeypatch, "valley", "ring")  # the orientation ring finds it too
     old = fit_map(galaxy_model, image, noise_sigma=sigma, peak=1.0)
     assert old.status_names() == ["CONVERGED"]
     np.testing.assert_allclose(np.asarray(old.params["e"][0]), [0.35491, -0.34563], atol=1e-4)
@@ -281,21 +295,12 @@ def test_a_wide_mode_gets_a_second_fit_from_its_valley_end(monkeypatch):
     rule 3 alone finds no start and ``valley_rival`` does."""
     from numpyro.infer.util import log_density
 
-    _, key_n = jax.random.split(jax.random.PRNGKey(606))
-    st = sims.noisy_stamps(key_n, jnp.tile(jnp.array([0.3, 0.0]), (100_000, 1)), snr=10)
-    image, sigma = np.asarray(st.image[94762]), float(st.noise_sigma)
+    image, sigma = _bench_stamps(606, 94762)
     fit = fit_map(galaxy_model, image, noise_sigma=sigma, peak=1.0)
     assert fit.status_names() == ["CONVERGED"]
     np.testing.assert_allclose(np.asarray(fit.params["e"][0]), [0.66668, -0.19062], atol=1e-4)
     np.testing.assert_allclose(np.asarray(fit.log_density), [58.011950], atol=1e-5)
-    from numpyro_shapes.fit import api
-
-    orig = api._resolve_rival
-
-    def no_valley(out, *args, which="rival", **kw):
-        return (out, np.zeros(0, np.int64)) if which == "valley" else orig(out, *args, which=which, **kw)
-
-    monkeypatch.setattr(api, "_resolve_rival", no_valley)
+    _without_rounds(monkeypatch, "valley")
     old = fit_map(galaxy_model, image, noise_sigma=sigma, peak=1.0)
     assert old.status_names() == ["CONVERGED"]
     e_old = np.asarray(old.params["e"][0])
@@ -323,14 +328,15 @@ def test_the_rotated_mode_gets_a_fit_of_its_own(monkeypatch, stamps_202, no_cont
     (a gap 0.134 against the rotation's 0.136) leads back to the fitted mode. The second fit
     from -e finds it; with that fit switched off (``SCREEN_ROTATED_NEAR`` = -inf) the fast path
     stops at the secondary mode and calls it CONVERGED (the case the 10^5 run counted). The
-    screen's second rival (rule 3) finds it too, and so does the continuation pass (the full
-    pass leaves this stamp unfinished), so both are switched off here throughout."""
+    screen's second rival (rule 3) finds it too, as do the orientation ring and the continuation
+    pass (the full pass leaves this stamp unfinished), so all three are switched off here
+    throughout."""
     import numpyro_shapes.fit.api as api
 
     first_only = api._resolve_rival
 
-    def without_second(out, *args, which="rival", **kwargs):
-        return (out, np.zeros(0, np.int64)) if which == "second" else first_only(out, *args, which=which, **kwargs)
+    def without_second(out, *args, which="rival", **kwargs):  # and without the orientation ring, which finds it too
+        return (out, np.zeros(0, np.int64)) if which in ("second", "ring") else first_only(out, *args, which=which, **kwargs)
 
     monkeypatch.setattr(api, "_resolve_rival", without_second)
     images, sigma = stamps_202
@@ -423,3 +429,58 @@ def test_global_mode_example_runs_at_tiny_size(capsys):
     out = mod.main(extra_rows=(8174, 0, 1))
     assert list(out["changed"]) == [8174]
     assert "stamp 8174" in capsys.readouterr().out
+
+
+def test_the_orientation_ring_takes_a_far_local_minimum_else_the_least_flat_rise():
+    """The ring's points go round |e| = |e_hat| from the mode's angle; a local minimum along the
+    ring farther than SCREEN_RADIUS and within SCREEN_RING_NEAR is the start (the lowest such);
+    where there is none, the ring point of least rise among those passing rule 3's test (not
+    rule 3's least ratio, which the far side's huge quadratic prediction would win); else none."""
+    mode = jnp.asarray([0.0, 0.7])
+    pts = np.asarray(ring_points(mode))
+    K = SCREEN_RING_ANGLES
+    assert pts.shape == (K - 1, 2)
+    np.testing.assert_allclose(np.linalg.norm(pts, axis=1), 0.7, atol=1e-12)
+    ang = np.unwrap(np.arctan2(pts[:, 1], pts[:, 0]))
+    np.testing.assert_allclose(np.diff(ang), 2 * np.pi / K, atol=1e-12)
+    np.testing.assert_allclose(ang[0], np.pi / 2 + 2 * np.pi / K, atol=1e-12)
+    h = jnp.asarray(np.diag([30.0, 30.0]))
+    step = pts - np.asarray(mode)
+    q = 0.5 * np.einsum("ji,ik,jk->j", step, np.asarray(h), step)
+    f = 2.0 + 0.0 * q  # a flat 2 everywhere but the mode: nothing qualifies
+    assert np.isinf(ring_rival(jnp.asarray(f), 0.0, mode, h, jnp.asarray(pts)).gap)
+    f[6] = 0.9 * SCREEN_RING_NEAR  # a far local minimum
+    f[9] = 0.5 * SCREEN_RING_NEAR  # and a lower one
+    res = ring_rival(jnp.asarray(f), 0.0, mode, h, jnp.asarray(pts))
+    np.testing.assert_allclose(res.point, pts[9], atol=1e-12)
+    np.testing.assert_allclose(res.gap, f[9])
+    f[9] = f[6] = 1.1 * max(SCREEN_RING_NEAR, SCREEN_FLAT_RISE)  # local minima too high for either rule
+    assert np.isinf(ring_rival(jnp.asarray(f), 0.0, mode, h, jnp.asarray(pts)).gap)
+    # on the mode's slope: rises along the ring, two of them flat by rule 3's test
+    f = np.minimum(q, 5.0)
+    f[1] = 0.15 * q[1]  # flat, the lower rise
+    f[7] = 0.03 * q[7]  # flatter in ratio (the far side) but a higher rise
+    assert f[1] < SCREEN_FLAT_RISE and f[7] < SCREEN_FLAT_RISE and f[1] < f[7] and f[7] / q[7] < f[1] / q[1]
+    res = ring_rival(jnp.asarray(f), 0.0, mode, h, jnp.asarray(pts))
+    np.testing.assert_allclose(res.point, pts[1], atol=1e-12)
+
+
+def test_the_orientation_ring_finds_the_prior_drawn_orientation_confusions(monkeypatch):
+    """The six stamps of ``bench_global.py``'s 10^5 prior-drawn run (MLE, S/N 10, seed 808,
+    ``global_1e5_prior_mle2_seed808.json``) that the grid, the valley and the rotation left
+    ``CONVERGED`` at a secondary mode: highly elliptical (|e| 0.63-0.93), the global mode at the
+    same modulus and another orientation, 0.007-0.15 higher. With the orientation ring each fit
+    returns the independent search's global mode; without its round none does."""
+    images, sigma = _bench_stamps(808, [7160, 18416, 49539, 51326, 74867, 75103], prior_drawn=True)
+    e_global = np.array([[0.90339, 0.01144], [-0.70009, 0.17720], [-0.72836, -0.17028], [0.81247, -0.26850],
+                         [-0.35121, -0.73719], [0.79655, 0.25996]])
+    lp_global = np.array([52.946939, 59.217378, 48.401044, 54.297936, 43.568168, 57.828043])
+    fit = fit_map(galaxy_model, images, noise_sigma=sigma, peak=1.0)
+    assert fit.status_names() == ["CONVERGED"] * 6
+    np.testing.assert_allclose(np.asarray(fit.params["e"]), e_global, atol=1e-4)
+    np.testing.assert_allclose(np.asarray(fit.log_density), lp_global, atol=1e-5)
+    _without_rounds(monkeypatch, "ring")
+    old = fit_map(galaxy_model, images, noise_sigma=sigma, peak=1.0)
+    assert old.status_names() == ["CONVERGED"] * 6
+    assert np.all(np.asarray(old.log_density) < lp_global - 5e-3)
+    assert np.all(np.linalg.norm(np.asarray(old.params["e"]) - e_global, axis=1) > 0.4)

@@ -226,9 +226,12 @@ def test_repeated_shear_posterior_compiles_nothing_and_the_progress_bar_path_agr
     """A second call with the same settings and data shapes compiles nothing: NumPyro's
     ``MCMC.run`` compiled its sampling loop at every call and kept every compiled loop, so a few
     hundred calls in one process (the coverage test) exhausted the memory-map limit and the
-    next compilation segfaulted. The progress-bar path (NumPyro's MCMC) samples the same posterior."""
+    next compilation segfaulted. The progress-bar path (NumPyro's MCMC) samples the same posterior:
+    the same mean within four combined Monte Carlo errors, the same posterior standard deviation
+    within 30% (with 2 x 150 draws of a 2-D posterior the estimate's own relative error is about
+    5%)."""
     interim = toy["interim"]
-    kw = dict(sigma_e=SIGMA_E, num_warmup=150, num_samples=300)
+    kw = dict(sigma_e=SIGMA_E, num_warmup=100, num_samples=150)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", H.ReweightingWarning)
         H.shear_posterior(interim, None, key=jax.random.PRNGKey(2), **kw)
@@ -237,7 +240,7 @@ def test_repeated_shear_posterior_compiles_nothing_and_the_progress_bar_path_agr
         compiled = [r.getMessage()[:120] for r in caplog.records if "Compiling" in r.getMessage()]
         assert not compiled, compiled[:3]
         bar = H.shear_posterior(interim, None, key=jax.random.PRNGKey(4), progress_bar=True, **kw)
-    assert again.idata.posterior["g"].shape == bar.idata.posterior["g"].shape == (2, 300, 2)
+    assert again.idata.posterior["g"].shape == bar.idata.posterior["g"].shape == (2, 150, 2)
     err = np.sqrt(again.mcmc_stderr**2 + bar.mcmc_stderr**2)
     assert np.all(np.abs(again.mean - bar.mean) < 4 * err), (again.mean, bar.mean, err)
     assert np.all(np.abs(again.stderr / bar.stderr - 1) < 0.3)

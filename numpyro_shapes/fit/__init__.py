@@ -55,9 +55,9 @@ from .per_galaxy import PerGalaxy, per_galaxy
 from .problem import GaussianObservation, gaussian_observation
 from .results import ELLIPTICITY_SITES, FitSpec, FitStatus, MapFit
 from .robust import START_GROUP
-from .screen import (SCREEN_ANGLES, SCREEN_FLAT, SCREEN_FLAT_RISE, SCREEN_NEAR, SCREEN_RADII, SCREEN_RADIUS, SCREEN_ROTATED_NEAR, SCREEN_STAGGER,
+from .screen import (SCREEN_ANGLES, SCREEN_FLAT, SCREEN_FLAT_RISE, SCREEN_NEAR, SCREEN_RADII, SCREEN_RADIUS, SCREEN_RING_ANGLES, SCREEN_RING_NEAR, SCREEN_ROTATED_NEAR, SCREEN_STAGGER,
                      SCREEN_VALLEY_EDGE, SCREEN_VALLEY_STEPS, SCREEN_VALLEY_WIDE, ScreenGrid, ScreenResult, flat_rival, rival_basin, screen_grid,
-                     second_rival, valley_points, valley_rival)
+                     ring_points, ring_rival, second_rival, valley_points, valley_rival)
 
 # the intermediate results, settings and private helpers, importable from the package as from
 # the module it replaces (the caches are the very objects the modules use)
@@ -98,6 +98,8 @@ __all__ = [
     "flat_rival",
     "valley_points",
     "valley_rival",
+    "ring_points",
+    "ring_rival",
     "ScreenGrid",
     "ScreenResult",
 ]

@@ -525,14 +525,16 @@ def _fit_from(starts: np.ndarray, rows: np.ndarray, fast: FastSettings, images: 
 def _resolve_rivals(out: FastFit, spec, fast: FastSettings, screen_gap: float, images: np.ndarray, sig, per_gal: bool,
                     model: Callable, model_kwargs: dict, batch_size: int, opt_level: int | None = None) -> tuple[FastFit, np.ndarray]:
     r"""The screen's second fits: from the grid's rival (:func:`_resolve_rival`), from its second
-    rival (:func:`~numpyro_shapes.fit.screen.second_rival`), then from the mode's 90° rotation $-\hat e$ where its objective is within
+    rival (:func:`~numpyro_shapes.fit.screen.second_rival`), from the valley probe's point
+    (:func:`~numpyro_shapes.fit.screen.valley_rival`), from the orientation ring's
+    (:func:`~numpyro_shapes.fit.screen.ring_rival`), then from the mode's 90° rotation $-\hat e$ where its objective is within
     :data:`~numpyro_shapes.fit.screen.SCREEN_ROTATED_NEAR` of the mode's (and ``screen_gap``).
 
     Returns:
         ``(out, unresolved)``: as :func:`_resolve_rival`, the rows of both passes."""
     rounds = [("rival", screen_gap)]
     if out.rotated_gap is not None:
-        rounds += [("second", screen_gap), ("valley", screen_gap), ("rotated", min(screen_gap, SCREEN_ROTATED_NEAR))]
+        rounds += [("second", screen_gap), ("valley", screen_gap), ("ring", screen_gap), ("rotated", min(screen_gap, SCREEN_ROTATED_NEAR))]
     unresolved = np.zeros(0, np.int64)
     for which, gap in rounds:
         out, rows = _resolve_rival(out, spec, fast, gap, images, sig, per_gal, model, model_kwargs, batch_size, which=which,
@@ -547,7 +549,8 @@ def _resolve_rival(out: FastFit, spec, fast: FastSettings, screen_gap: float, im
     """One round of the screen's second fits, and the pick between the two modes.
 
     Every converged row whose gap (``which``: ``"rival"``, the grid's rival basin, ``"second"``,
-    its second rival, or ``"rotated"``, the mode's 90° rotation) is below ``screen_gap`` is fitted again from that
+    its second rival, ``"valley"``, the valley probe's point, ``"ring"``, the orientation ring's,
+    or ``"rotated"``, the mode's 90° rotation) is below ``screen_gap`` is fitted again from that
     start (the full fast pass with twice its iterations, judged); a second fit that ends
     unconverged goes on once more from its end point. The second mode replaces the first where it converged
     with a higher log density; where both converged at distinct modes of equal density (to

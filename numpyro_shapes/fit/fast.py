@@ -19,7 +19,7 @@ from .._xla import jit
 from .problem import _candidates, _flat_inverse, _latent_sites, gaussian_observation
 from .results import ELLIPTICITY_SITES, FitStatus, GalaxyFit
 from .._linalg import eigh, spd_solve
-from .screen import rival_basin, screen_grid, second_rival, valley_points, valley_rival
+from .screen import ScreenResult, ring_points, ring_rival, rival_basin, screen_grid, second_rival, valley_points, valley_rival
 from .status import _information, _status
 
 
@@ -81,6 +81,8 @@ class FastFit(NamedTuple):
     second_start: jax.Array | None = None  # (k,) that point with the mode's other parameters (flat)
     valley_gap: jax.Array | None = None  # f at the flattest direction's rival point minus f at the mode (inf: none)
     valley_start: jax.Array | None = None  # (k,) that point with the mode's other parameters (flat)
+    ring_gap: jax.Array | None = None  # f at the orientation ring's rival point minus f at the mode (inf: none)
+    ring_start: jax.Array | None = None  # (k,) that point with the mode's other parameters (flat)
 
 
 class _LMState(NamedTuple):
@@ -356,12 +358,19 @@ def _fit_one_fast(image, noise_sigma, x_start, plan: FastPlan, *, model, kwargs,
     t_valley = jnp.tile(theta_flat, (v_points.shape[0], 1)).at[:, offset : offset + dim].set(v_points)
     f_valley = jnp.where(v_inside, jax.vmap(f_screen)(t_valley), jnp.inf)
     valley = valley_rival(f_valley, f_mode, e_hat, h_ee, v_points, v_inside)
+    if dim == 2:  # the orientation ring: the circle |e| = |e_hat|, finer than the grid's
+        r_points = ring_points(e_hat)
+        t_ring = jnp.tile(theta_flat, (r_points.shape[0], 1)).at[:, offset : offset + dim].set(r_points)
+        ring = ring_rival(jax.vmap(f_screen)(t_ring), f_mode, e_hat, h_ee, r_points)
+    else:  # one component: its "ring" is the rotation, fitted below
+        ring = ScreenResult(jnp.asarray(jnp.inf, theta_flat.dtype), e_hat)
     rotated = theta_flat.at[offset : offset + dim].set(-e_hat)  # the 90° rotation, the likeliest confusion
     f_rot = f_screen(rotated)
     gap_rot = jnp.where(jnp.isfinite(f_rot), f_rot - f_mode, jnp.inf)
     return FastFit(fit, extra, rival.gap, theta_flat.at[offset : offset + dim].set(rival.point), gap_rot, rotated,
                    second.gap, theta_flat.at[offset : offset + dim].set(second.point),
-                   valley.gap, theta_flat.at[offset : offset + dim].set(valley.point))
+                   valley.gap, theta_flat.at[offset : offset + dim].set(valley.point),
+                   ring.gap, theta_flat.at[offset : offset + dim].set(ring.point))
 
 
 def _fast_path_refusal(model, kwargs, image, noise_sigma, key) -> str | None:

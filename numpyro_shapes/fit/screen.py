@@ -23,7 +23,10 @@ rotation $-\hat e$ gets a second fit of its own where $f(-\hat e) - f(\hat e)$ i
 grid rival can edge out by a hundredth of a unit and miss. And four points along the mode's
 flattest direction (:func:`valley_points`, judged by :func:`valley_rival`) look for a basin at
 the far end of a long valley, between the grid's circles; a mode whose least curvature is below
-:data:`SCREEN_VALLEY_WIDE` (a wide one) gets a fit from that end whatever they show.
+:data:`SCREEN_VALLEY_WIDE` (a wide one) gets a fit from that end whatever they show. The
+orientation ring (:func:`ring_points`, :func:`ring_rival`: the circle $|e| = |\hat e|$ at
+:data:`SCREEN_RING_ANGLES` angles) looks for the same galaxy in another orientation, finer than
+the grid's outer circles, where a highly elliptical galaxy's modes are narrow in angle.
 
 Why a local minimum on the grid, not any low grid value: at S/N 10 the likelihood is broad, and
 a fifth of the galaxies have grid points a third of the unit disk away from the mode within one
@@ -82,6 +85,15 @@ SCREEN_VALLEY_EDGE = 0.99
 #: so the quadratic model says nothing about the far end of its valley, and the valley's far
 #: point on its flatter side gets a second fit whatever its rise (:func:`valley_rival`).
 SCREEN_VALLEY_WIDE = 5.0
+
+#: Angles of the orientation ring (:func:`ring_points`): the circle $|e| = |\hat e|$ through the
+#: mode, where a highly elliptical galaxy's other orientations lie, finer than the grid's circles.
+SCREEN_RING_ANGLES = 16
+
+#: A ring point that is a local minimum of $f$ along the ring, farther than
+#: :data:`SCREEN_RADIUS` from the mode, within this of the mode's objective, gets a second fit
+#: (:func:`ring_rival`).
+SCREEN_RING_NEAR = 0.5
 
 #: The mode's 90° rotation, $-\hat e$ (the orientation a small, noisy galaxy is most often
 #: confused with), gets a second fit of its own where its objective is within this of the
@@ -317,6 +329,69 @@ def valley_rival(f_points: jax.Array, f_mode: jax.Array, e_mode: jax.Array, curv
     j = jnp.argmax(reach)
     use = ~jnp.isfinite(flat.gap) & (lam_min < wide) & jnp.isfinite(ratio[jnp.argmin(ratio)]) & (reach[j] > 0)
     return ScreenResult(jnp.where(use, f[j] - f_mode, flat.gap), jnp.where(use, points[j], flat.point))
+
+
+def ring_points(e_mode: jax.Array, n_angles: int = SCREEN_RING_ANGLES) -> jax.Array:
+    r"""The orientation ring: $e_k = |\hat e|\,(\cos(\hat\phi + 2\pi k/K), \sin(\hat\phi + 2\pi k/K))$
+    for $k = 1, \ldots, K - 1$, $K$ = ``n_angles`` ($\hat\phi$ the mode's angle in the
+    ellipticity plane, twice its position angle; $k = 0$ is the mode itself).
+
+    Args:
+        e_mode: ``(2,)`` the mode's ellipticity.
+        n_angles: $K$.
+
+    Returns:
+        ``(K - 1, 2)`` ellipticities, in order around the ring.
+    """
+    m = jnp.linalg.norm(e_mode)
+    phi = jnp.arctan2(e_mode[1], e_mode[0])
+    ang = phi + 2.0 * jnp.pi * jnp.arange(1, n_angles, dtype=e_mode.dtype) / n_angles
+    return m * jnp.stack([jnp.cos(ang), jnp.sin(ang)], axis=-1)
+
+
+def ring_rival(f_points: jax.Array, f_mode: jax.Array, e_mode: jax.Array, curvature: jax.Array, points: jax.Array,
+               near: float = SCREEN_RING_NEAR, radius: float = SCREEN_RADIUS) -> ScreenResult:
+    r"""The orientation ring's start: the ring point of least rise $\Delta_k = f(e_k) - f(\hat e)$
+    among those that are local minima of $f$ along the ring (the mode, $k = 0$, in the
+    sequence), farther than ``radius`` from $\hat e$ and with $\Delta_k <$ ``near``; where none is,
+    of the points that pass rule 3's test (:func:`flat_rival`: farther than ``radius / 3``,
+    $\Delta_k$ below :data:`SCREEN_FLAT` of the quadratic prediction $q_k$ and below
+    :data:`SCREEN_FLAT_RISE`) the one of least rise. (Not rule 3's least ratio: on the far side
+    of the ring $q_k$ is the quadratic model far outside its range, tens of units, and the
+    least ratio falls there, beside the mode's rotation, not beside the basin next to the mode.)
+
+    At S/N 10 a highly elliptical galaxy is often confused in orientation alone: on 10⁵
+    prior-drawn stamps the six fits that stopped at a secondary mode had the global mode's
+    modulus to 0.1 and another angle, at $|e|$ 0.63–0.93, where the grid's circles are coarser
+    than a mode's angular width (``docs/performance.md``). The ring samples that circle every
+    $2\pi/K$ in the ellipticity plane: a basin of its own is a local minimum there, and one
+    beside the mode's own slope a point that rose much less than the quadratic prediction.
+
+    Args:
+        f_points: ``(K - 1,)`` the objective at ``points`` (non-finite values count as ``+inf``).
+        f_mode: the objective at the mode.
+        e_mode: ``(2,)`` the mode's ellipticity.
+        curvature: ``(2, 2)`` $H_{ee}$ at the mode.
+        points: ``(K - 1, 2)`` :func:`ring_points`.
+        near: the largest rise of a local minimum that qualifies.
+        radius: the least distance from the mode of a local minimum that qualifies.
+
+    Returns:
+        ScreenResult: the rise at the point chosen (``inf`` if none qualifies) and that point
+        (the mode's ellipticity where none does).
+    """
+    f = jnp.where(jnp.isfinite(f_points), f_points, jnp.inf)
+    rise = jnp.concatenate([jnp.zeros((1,), f.dtype), f - f_mode])  # around the ring from the mode
+    local = (rise < jnp.roll(rise, 1)) & (rise < jnp.roll(rise, -1))
+    dist = jnp.linalg.norm(points - e_mode, axis=-1)
+    ok = local[1:] & (dist > radius) & (rise[1:] < near)
+    step = points - e_mode
+    q = 0.5 * jnp.einsum("ji,ik,jk->j", step, curvature, step)
+    flat = (dist > radius / 3) & (q > 0) & (rise[1:] < SCREEN_FLAT * q) & (rise[1:] < SCREEN_FLAT_RISE)
+    score = jnp.where(ok, rise[1:], jnp.where(flat & ~jnp.any(ok), rise[1:], jnp.inf))
+    i = jnp.argmin(score)
+    found = jnp.isfinite(score[i])
+    return ScreenResult(jnp.where(found, rise[1:][i], jnp.inf), jnp.where(found, points[i], e_mode))
 
 
 def valley_points(e_mode: jax.Array, curvature: jax.Array, steps: tuple = SCREEN_VALLEY_STEPS,
