@@ -440,12 +440,12 @@ def _continue_unfinished(out: FastFit, rows: np.ndarray, fast: FastSettings, ima
                          model: Callable, model_kwargs: dict, batch_size: int, opt_level: int | None = None) -> tuple[FastFit, np.ndarray]:
     r"""The rows the fast passes left at ``MAX_ITERATIONS``, fitted on from their last iterate once
     (:func:`_continue_settings`: twice the iterations, :data:`CONTINUE_EXACT` of them exact,
-    judged, screened) before anything goes to the robust fallback. At S/N 10 the full pass
-    leaves about 7% of the paper's stamps short of the convergence test ($\lambda^2 < $ ``tol``),
-    most of them a small step from the mode (an exact step takes the residual term's second
-    derivatives of the mean from the coarse renderer, so near the mode it converges linearly,
-    and three of them can fall short), and a pass with more exact steps finishes nearly all of
-    them at a small fraction of the robust path's cost per galaxy (``docs/performance.md``).
+    judged, screened) before anything goes to the robust fallback. At low S/N the full pass
+    leaves some rows short of the convergence test ($\lambda^2 < $ ``tol``) a small step from
+    their mode (an exact step takes the residual term's second derivatives of the mean from the
+    coarse renderer, so near the mode it converges linearly, and the full pass's few exact steps
+    can fall short); a pass with more exact steps finishes nearly all of them at a small
+    fraction of the robust path's cost per galaxy (``docs/api/fit.md``).
 
     Returns:
         ``(out, rows)``: the updated result and the rows still unconverged (``rows`` itself where
@@ -454,10 +454,11 @@ def _continue_unfinished(out: FastFit, rows: np.ndarray, fast: FastSettings, ima
         return out, rows
     status = np.asarray(out.fit.status)[rows]
     flat = np.asarray(out.fit.flat)[rows]
-    go = rows[(status == FitStatus.MAX_ITERATIONS) & np.all(np.isfinite(flat), axis=1)]
+    take = (status == FitStatus.MAX_ITERATIONS) & np.all(np.isfinite(flat), axis=1)
+    go = rows[take]
     if not go.size:
         return out, rows
-    got = _fit_from(np.asarray(out.fit.flat)[go], go, fast, images, sig, per_gal, model, model_kwargs, batch_size, opt_level,
+    got = _fit_from(flat[take], go, fast, images, sig, per_gal, model, model_kwargs, batch_size, opt_level,
                     settings=_continue_settings(fast))
     out = _set_rows(out, go, got)
     return out, rows[np.asarray(out.fit.status)[rows] != FitStatus.CONVERGED]

@@ -278,15 +278,23 @@ def flat_rival(f_points: jax.Array, f_mode: jax.Array, e_mode: jax.Array, curvat
     """
     f = jnp.where(jnp.isfinite(f_points), f_points, jnp.inf)
     points = jnp.asarray(points)
-    step = points - e_mode
-    dist = jnp.linalg.norm(step, axis=-1)
     rise = f - f_mode
-    q = 0.5 * jnp.einsum("ji,ik,jk->j", step, curvature, step)
-    flat_point = (dist > radius / 3) & (q > 0) & (rise < flat * q) & (rise < flat_rise)
+    flat_point, q = _flat_points(rise, points, e_mode, curvature, radius, flat, flat_rise)
     ratio = jnp.where(flat_point, rise / jnp.where(q > 0, q, 1.0), jnp.inf)
     i = jnp.argmin(ratio)
     found = jnp.isfinite(ratio[i])
     return ScreenResult(jnp.where(found, rise[i], jnp.inf), jnp.where(found, points[i], e_mode))
+
+
+def _flat_points(rise: jax.Array, points: jax.Array, e_mode: jax.Array, curvature: jax.Array, radius: float,
+                 flat: float, flat_rise: float) -> tuple[jax.Array, jax.Array]:
+    r"""Rule 3's test: which points lie farther than ``radius / 3`` from $\hat e$ with a rise
+    below ``flat_rise`` and below ``flat`` times their quadratic prediction
+    $q_j = \tfrac12 (e_j - \hat e)^\top H_{ee} (e_j - \hat e)$; returns ``(mask, q)``."""
+    step = points - e_mode
+    dist = jnp.linalg.norm(step, axis=-1)
+    q = 0.5 * jnp.einsum("ji,ik,jk->j", step, curvature, step)
+    return (dist > radius / 3) & (q > 0) & (rise < flat * q) & (rise < flat_rise), q
 
 
 def valley_rival(f_points: jax.Array, f_mode: jax.Array, e_mode: jax.Array, curvature: jax.Array, points: jax.Array,
@@ -298,11 +306,9 @@ def valley_rival(f_points: jax.Array, f_mode: jax.Array, e_mode: jax.Array, curv
     prediction $q_s = \tfrac12 s^2 \lambda_\mathrm{min}$).
 
     A valley that bends away from $v_\mathrm{min}$ leaves its straight-line points on its
-    stiff wall: at S/N 10 a second mode 0.38 away, 10° off $v_\mathrm{min}$, with a barrier of
-    0.026 between, showed rises of 0.47 and 0.74 of $q_s$ on the straight line (stamp 94762 of
-    ``bench_global.py``'s seed 606), above rule 3's :data:`SCREEN_FLAT`. A fit started at the
-    far point follows the valley wherever it bends; it costs a second fit for the few modes as
-    wide as that (0.7% of the paper's S/N-10 MLE stamps, 0.1% of the MAP's, ``docs/api/fit.md``).
+    stiff wall, where they rise by more than rule 3's :data:`SCREEN_FLAT` of $q_s$ however low
+    the barrier to a second mode at its end; a fit started at the far point follows the valley
+    wherever it bends. It costs a second fit for the few modes that wide (``docs/api/fit.md``).
 
     Args:
         f_points: ``(m,)`` the objective at ``points`` (non-finite values count as ``+inf``).
@@ -360,10 +366,9 @@ def ring_rival(f_points: jax.Array, f_mode: jax.Array, e_mode: jax.Array, curvat
     of the ring $q_k$ is the quadratic model far outside its range, tens of units, and the
     least ratio falls there, beside the mode's rotation, not beside the basin next to the mode.)
 
-    At S/N 10 a highly elliptical galaxy is often confused in orientation alone: on 10⁵
-    prior-drawn stamps the six fits that stopped at a secondary mode had the global mode's
-    modulus to 0.1 and another angle, at $|e|$ 0.63–0.93, where the grid's circles are coarser
-    than a mode's angular width (``docs/performance.md``). The ring samples that circle every
+    At low S/N a highly elliptical galaxy is confused in orientation alone: its other modes lie
+    near the circle $|e| = |\hat e|$ at other angles, and its modes are narrower in angle than the
+    grid's outer circles are spaced (``docs/api/fit.md``). The ring samples that circle every
     $2\pi/K$ in the ellipticity plane: a basin of its own is a local minimum there, and one
     beside the mode's own slope a point that rose much less than the quadratic prediction.
 
@@ -385,9 +390,7 @@ def ring_rival(f_points: jax.Array, f_mode: jax.Array, e_mode: jax.Array, curvat
     local = (rise < jnp.roll(rise, 1)) & (rise < jnp.roll(rise, -1))
     dist = jnp.linalg.norm(points - e_mode, axis=-1)
     ok = local[1:] & (dist > radius) & (rise[1:] < near)
-    step = points - e_mode
-    q = 0.5 * jnp.einsum("ji,ik,jk->j", step, curvature, step)
-    flat = (dist > radius / 3) & (q > 0) & (rise[1:] < SCREEN_FLAT * q) & (rise[1:] < SCREEN_FLAT_RISE)
+    flat, _ = _flat_points(rise[1:], points, e_mode, curvature, radius, SCREEN_FLAT, SCREEN_FLAT_RISE)
     score = jnp.where(ok, rise[1:], jnp.where(flat & ~jnp.any(ok), rise[1:], jnp.inf))
     i = jnp.argmin(score)
     found = jnp.isfinite(score[i])
