@@ -484,3 +484,24 @@ def test_the_orientation_ring_finds_the_prior_drawn_orientation_confusions(monke
     assert old.status_names() == ["CONVERGED"] * 6
     assert np.all(np.asarray(old.log_density) < lp_global - 5e-3)
     assert np.all(np.linalg.norm(np.asarray(old.params["e"]) - e_global, axis=1) > 0.4)
+
+
+def test_the_robust_fallback_never_replaces_a_higher_mode_the_screen_found(monkeypatch):
+    """Stamp 44384 of ``bench_global.py``'s 10^5 prior-drawn run (MLE, S/N 10, seed 1010,
+    ``global_1e5_prior_mle2_seed1010.json``): the grid's rival takes the fit to the global mode
+    (the independent search's), the second rival's fit then ends unconverged, and the row goes
+    to the robust fallback as ``MULTIMODAL``; the fallback, fitting afresh, settles on the lower
+    mode. The held mode stays, flagged ``MULTIMODAL``; without that rule the lower mode came
+    back ``CONVERGED``."""
+    from numpyro_shapes.fit import api
+
+    images, sigma = _bench_stamps(1010, [44384], prior_drawn=True)
+    e_global, lp_global = np.array([-0.80328, 0.13743]), 58.272622
+    fit = fit_map(galaxy_model, images, noise_sigma=sigma, peak=1.0)
+    assert fit.status_names() == ["MULTIMODAL"]
+    np.testing.assert_allclose(np.asarray(fit.params["e"])[0], e_global, atol=1e-4)
+    np.testing.assert_allclose(np.asarray(fit.log_density)[0], lp_global, atol=1e-5)
+    monkeypatch.setattr(api, "_keep_held_modes", lambda held, held_extra, out, extra, fast_rows, redo: (out, extra, fast_rows))
+    old = fit_map(galaxy_model, images, noise_sigma=sigma, peak=1.0)
+    assert old.status_names() == ["CONVERGED"]
+    assert float(np.asarray(old.log_density)[0]) < lp_global - 0.1

@@ -405,11 +405,13 @@ def _fit_map(at_mode, model, images, noise_sigma, model_kwargs, opts: FitOptions
             bs = min(int(batch_size), _FALLBACK_CHUNK)  # fixed length: one compilation for any count
             again = _run_chunks(_runner(model, take_kwargs(model_kwargs, redo), robust, per_gal, level), host_images[redo], sub, per_gal, bs,
                                 exact=True)
+            held, held_extra = out, extra
             out = _set_rows(out, redo, again)
             fast_rows[redo] = False
             if screen is not None:  # the robust path's modes get the same screen
                 out, extra, fast_rows = _screen_fallback(out, extra, again, redo, fast_rows, spec, fast, screen_gap, host_images,
                                                          host_sig if per_gal else sig, per_gal, model, model_kwargs, refit_bs, level)
+                out, extra, fast_rows = _keep_held_modes(held, held_extra, out, extra, fast_rows, redo)
     else:
         out = _run_chunks(_runner(model, model_kwargs, robust, per_gal, level), images, sig, per_gal, int(batch_size))
         extra, fast_rows = None, np.zeros(n, bool)
@@ -481,6 +483,29 @@ def _rival_settings(fast: FastSettings) -> FastSettings:
     """The pass of a fit from a given start: the full fast pass with twice its iterations (from a
     far start a fit needs more steps than from the moments), judged."""
     return fast._replace(given_start=True, judge_last=True, iterations=2 * fast.iterations)
+
+
+def _keep_held_modes(held, held_extra, out, extra, fast_rows: np.ndarray, redo: np.ndarray):
+    """The screen's ``MULTIMODAL`` rows sent to the robust fallback (a second fit from a rival
+    start that did not converge) keep the mode they held where the fallback's result has a lower
+    log density: the fallback starts afresh and can settle on a lower mode than one the screen
+    already found, and a lower mode never replaces a higher one. They stay ``MULTIMODAL``.
+
+    Returns:
+        ``(out, extra, fast_rows)`` updated."""
+    lp_held = np.asarray(held.log_density)[redo]
+    lp_new = np.asarray(out.log_density)[redo]
+    tie_tol = 1e-9 * np.maximum(1.0, np.abs(lp_held))
+    back = (np.asarray(held.status)[redo] == FitStatus.MULTIMODAL) & np.isfinite(lp_held) & ~(lp_new > lp_held + tie_tol)
+    if not back.any():
+        return out, extra, fast_rows
+    rows = redo[back]
+    out = _set_rows(out, rows, jax.tree_util.tree_map(lambda a: np.asarray(a)[rows], held))
+    if extra is not None:
+        extra = _set_rows(extra, rows, jax.tree_util.tree_map(lambda a: np.asarray(a)[rows], held_extra))
+    fast_rows = fast_rows.copy()
+    fast_rows[rows] = True
+    return out, extra, fast_rows
 
 
 def _screen_fallback(out, extra, again, redo, fast_rows, spec, fast: FastSettings, screen_gap, images, sig, per_gal, model,

@@ -77,13 +77,23 @@ _FALLBACK_CHUNK = 8
 #: fallback refits, a short S/N point) share one compilation instead of compiling per size.
 MIN_CHUNK = 32
 
+#: Calls of up to this many rows run in chunks of :data:`MIN_CHUNK` (several chunks of one
+#: length, through :func:`map_chunks`' threads), not in one chunk of their own power of two: a
+#: model configuration then compiles one program for every small call, where 32, 64, 128 and
+#: 256 rows would each compile their own. Above it a call is large enough that one program of
+#: its own length (at most ``batch_size``) pays for itself.
+SMALL_CALL_ROWS = 8 * MIN_CHUNK
+
 
 def chunk_size(n: int, batch_size: int) -> int:
-    """Compiled chunk length for ``n`` rows: ``n`` rounded up to a power of two, at least
-    :data:`MIN_CHUNK`, at most ``batch_size``. Only ``log2(batch_size / MIN_CHUNK) + 1``
-    distinct lengths ever occur, so varying ``n`` does not recompile for every new size."""
+    """Compiled chunk length for ``n`` rows, at most ``batch_size``: :data:`MIN_CHUNK` for up
+    to :data:`SMALL_CALL_ROWS` rows, else ``n`` rounded up to a power of two. Only
+    ``log2(batch_size / SMALL_CALL_ROWS) + 1`` distinct lengths occur above the small calls'
+    one, so varying ``n`` does not recompile for every new size."""
     b = max(int(batch_size), 1)
-    return min(b, max(MIN_CHUNK, 1 << max(int(n) - 1, 0).bit_length()))
+    if int(n) <= SMALL_CALL_ROWS:
+        return min(b, MIN_CHUNK)
+    return min(b, 1 << max(int(n) - 1, 0).bit_length())
 
 
 def _chunk_length(n: int, batch_size: int, exact: bool) -> int:
