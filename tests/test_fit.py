@@ -630,13 +630,13 @@ def test_start_groups_divide_the_pairs():
 
 def test_chunking_pads_to_few_compiled_lengths():
     from numpyro_shapes.fit import MIN_CHUNK, chunk_size, map_chunks
-    from numpyro_shapes.fit.chunks import SMALL_CALL_ROWS
+    from numpyro_shapes._xla import SMALL_CALL_ROWS
 
     # every small call in chunks of one length; above it the call's own power of two
     assert chunk_size(1, 4096) == MIN_CHUNK and chunk_size(SMALL_CALL_ROWS, 4096) == MIN_CHUNK
     assert chunk_size(SMALL_CALL_ROWS + 1, 4096) == 2 * SMALL_CALL_ROWS
     assert chunk_size(10**6, 4096) == 4096 and chunk_size(5, 8) == 8 and chunk_size(100, 100) == MIN_CHUNK
-    assert {chunk_size(n, 1024) for n in range(1, 5000)} == {MIN_CHUNK, 512, 1024}
+    assert {chunk_size(n, 1024) for n in range(1, 5000)} == {MIN_CHUNK, 2 * SMALL_CALL_ROWS, 512, 1024}
     seen = []
 
     def run(a, b):

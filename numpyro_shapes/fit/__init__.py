@@ -49,7 +49,7 @@ The package, one idea per module (imports flow down this list, never up):
 from . import api, chunks, contract, fast, moments, per_galaxy, problem, results, robust, runners, screen, status  # noqa: F401 (the modules, by name)
 from .api import fit_map
 from .contract import canonical_model
-from .chunks import MIN_CHUNK, SMALL_CALL_ROWS, auto_batch_size, chunk_size, default_threads, map_chunks
+from .chunks import MIN_CHUNK, auto_batch_size, chunk_size, default_threads, map_chunks
 from .moments import Moments, adaptive_moments, image_moments, moments_ellipticity
 from .per_galaxy import PerGalaxy, per_galaxy
 from .problem import GaussianObservation, gaussian_observation
@@ -87,7 +87,6 @@ __all__ = [
     "gaussian_observation",
     "auto_batch_size",
     "MIN_CHUNK",
-    "SMALL_CALL_ROWS",
     "chunk_size",
     "map_chunks",
     "default_threads",

@@ -12,6 +12,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from .._xla import SMALL_CALL_ROWS
 from ..errors import ShapesValueError
 
 #: Environment variable that sets the number of threads chunks are dispatched from.
@@ -77,19 +78,15 @@ _FALLBACK_CHUNK = 8
 #: fallback refits, a short S/N point) share one compilation instead of compiling per size.
 MIN_CHUNK = 32
 
-#: Calls of up to this many rows run in chunks of :data:`MIN_CHUNK` (several chunks of one
-#: length, through :func:`map_chunks`' threads), not in one chunk of their own power of two: a
-#: model configuration then compiles one program for every small call, where 32, 64, 128 and
-#: 256 rows would each compile their own. Above it a call is large enough that one program of
-#: its own length (at most ``batch_size``) pays for itself.
-SMALL_CALL_ROWS = 8 * MIN_CHUNK
-
 
 def chunk_size(n: int, batch_size: int) -> int:
-    """Compiled chunk length for ``n`` rows, at most ``batch_size``: :data:`MIN_CHUNK` for up
-    to :data:`SMALL_CALL_ROWS` rows, else ``n`` rounded up to a power of two. Only
-    ``log2(batch_size / SMALL_CALL_ROWS) + 1`` distinct lengths occur above the small calls'
-    one, so varying ``n`` does not recompile for every new size."""
+    """Compiled chunk length for ``n`` rows, at most ``batch_size``: :data:`MIN_CHUNK` for a
+    small call (up to ``numpyro_shapes._xla.SMALL_CALL_ROWS`` rows, the calls compiled at XLA's
+    level 0), else ``n`` rounded up to a power of two. A model configuration then compiles one
+    program for every small call (several chunks of one length, through :func:`map_chunks`'
+    threads), where 32, 64 and 128 rows would each compile their own; above it only
+    ``log2(batch_size / SMALL_CALL_ROWS)`` more lengths occur, so varying ``n`` does not
+    recompile for every new size."""
     b = max(int(batch_size), 1)
     if int(n) <= SMALL_CALL_ROWS:
         return min(b, MIN_CHUNK)
