@@ -491,16 +491,27 @@ def test_the_robust_fallback_never_replaces_a_higher_mode_the_screen_found(monke
     ``global_1e5_prior_mle2_seed1010.json``): the grid's rival takes the fit to the global mode
     (the independent search's), the second rival's fit then ends unconverged, and the row goes
     to the robust fallback as ``MULTIMODAL``; the fallback, fitting afresh, settles on the lower
-    mode. The held mode stays, flagged ``MULTIMODAL``; without that rule the lower mode came
-    back ``CONVERGED``."""
+    mode, where the fast pass that screens it ends ``MAX_ITERATIONS``. Two rules each return the
+    global mode, flagged ``MULTIMODAL``: the held mode stays (``_keep_held_modes``), and the
+    fallback's mode is screened with that pass's screen (``_screened_at_held``). Without both,
+    the lower mode came back ``CONVERGED``."""
     from numpyro_shapes.fit import api
 
     images, sigma = _bench_stamps(1010, [44384], prior_drawn=True)
     e_global, lp_global = np.array([-0.80328, 0.13743]), 58.272622
-    fit = fit_map(galaxy_model, images, noise_sigma=sigma, peak=1.0)
-    assert fit.status_names() == ["MULTIMODAL"]
-    np.testing.assert_allclose(np.asarray(fit.params["e"])[0], e_global, atol=1e-4)
-    np.testing.assert_allclose(np.asarray(fit.log_density)[0], lp_global, atol=1e-5)
+
+    def check(fit):
+        assert fit.status_names() == ["MULTIMODAL"]
+        np.testing.assert_allclose(np.asarray(fit.params["e"])[0], e_global, atol=1e-4)
+        np.testing.assert_allclose(np.asarray(fit.log_density)[0], lp_global, atol=1e-5)
+
+    check(fit_map(galaxy_model, images, noise_sigma=sigma, peak=1.0))
+    keep_held = api._keep_held_modes
+    monkeypatch.setattr(api, "_keep_held_modes", lambda held, held_extra, out, extra, fast_rows, redo: (out, extra, fast_rows))
+    check(fit_map(galaxy_model, images, noise_sigma=sigma, peak=1.0))
+    monkeypatch.setattr(api, "_keep_held_modes", keep_held)
+    monkeypatch.setattr(api, "_screened_at_held", lambda got, held, stay: got)
+    check(fit_map(galaxy_model, images, noise_sigma=sigma, peak=1.0))
     monkeypatch.setattr(api, "_keep_held_modes", lambda held, held_extra, out, extra, fast_rows, redo: (out, extra, fast_rows))
     old = fit_map(galaxy_model, images, noise_sigma=sigma, peak=1.0)
     assert old.status_names() == ["CONVERGED"]

@@ -513,7 +513,11 @@ def _screen_fallback(out, extra, again, redo, fast_rows, spec, fast: FastSetting
     """The global-mode screen of the robust fallback's converged modes: a fast pass started at
     each (it stays at that mode and screens it), then :func:`_resolve_rivals`. Rows whose pass
     converged (or came out ``MULTIMODAL``) take its result: the same mode or a higher one, now
-    the fast path's, with its ``at_mode`` output in ``extra``.
+    the fast path's, with its ``at_mode`` output in ``extra``. A pass that did not converge at
+    the robust mode (``MAX_ITERATIONS`` a step from it) still evaluated the screen there: the
+    robust mode is screened with it, and keeps the robust path's result (its ``at_mode`` is
+    recomputed by the caller, as for every fallback row) unless a second fit finds a higher mode
+    or the row comes out ``MULTIMODAL``.
 
     Returns:
         ``(out, extra, fast_rows)`` updated."""
@@ -522,17 +526,36 @@ def _screen_fallback(out, extra, again, redo, fast_rows, spec, fast: FastSetting
         return out, extra, fast_rows
     sub = sig[rows] if per_gal else sig
     got = _fit_from(np.asarray(out.flat)[rows], rows, fast, images, sig, per_gal, model, model_kwargs, batch_size, opt_level)
+    held = jax.tree_util.tree_map(lambda a: np.asarray(a)[rows], out)  # the robust modes
+    stay = np.asarray(got.fit.status) != FitStatus.CONVERGED
+    got = _screened_at_held(got, held, stay)
     got, unresolved = _resolve_rivals(got, spec, fast, screen_gap, images[rows], sub, per_gal, model, take_kwargs(model_kwargs, rows),
                                       batch_size, opt_level)
-    status = np.asarray(got.fit.status)
-    keep = (status == FitStatus.CONVERGED) | (status == FitStatus.MULTIMODAL)
+    status = np.array(got.fit.status)
+    moved = np.any(np.asarray(got.fit.flat) != held.flat, axis=1)  # a second fit's higher mode replaced it
+    settled = (status == FitStatus.CONVERGED) | (status == FitStatus.MULTIMODAL)
+    keep = settled & (~stay | moved)
+    flagged = rows[stay & ~moved & (status == FitStatus.MULTIMODAL)]  # the robust mode, now MULTIMODAL
     take = jax.tree_util.tree_map(lambda a: np.asarray(a)[keep], got)
     out = _set_rows(out, rows[keep], take.fit)
+    if flagged.size:
+        out_status = np.array(out.status)
+        out_status[flagged] = FitStatus.MULTIMODAL
+        out = out._replace(status=out_status)
     if extra is not None:
         extra = _set_rows(extra, rows[keep], take.at_mode)
     fast_rows = fast_rows.copy()
     fast_rows[rows[keep]] = True
     return out, extra, fast_rows
+
+
+def _screened_at_held(got: FastFit, held, stay: np.ndarray) -> FastFit:
+    """``got`` (fast passes started at the robust modes ``held``) with the rows ``stay``, whose
+    pass did not converge, holding the robust mode itself beside the screen the pass evaluated
+    there: their rival fits then judge the robust mode."""
+    if not stay.any():
+        return got
+    return got._replace(fit=_set_rows(got.fit, np.flatnonzero(stay), jax.tree_util.tree_map(lambda a: a[stay], held)))
 
 
 def _fit_from(starts: np.ndarray, rows: np.ndarray, fast: FastSettings, images: np.ndarray, sig, per_gal: bool,
