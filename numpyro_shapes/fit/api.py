@@ -16,7 +16,7 @@ from .._xla import opt_level_for
 from ..errors import ShapesShapeError, ShapesValueError, check_image, check_integer, check_noise_sigma, require_x64
 from ..inputs import as_stamps
 from .contract import canonical_model
-from .chunks import _FALLBACK_CHUNK, _REFIT_CHUNK, _run_chunks, _set_rows, auto_batch_size, chunk_size
+from .chunks import _FALLBACK_CHUNK, _REFIT_CHUNK, _rows, _run_chunks, _set_rows, auto_batch_size, chunk_size
 from .fast import FastFit, FastSettings
 from .per_galaxy import check_per_galaxy, row_kwargs, take_kwargs
 from .screen import SCREEN_ROTATED_NEAR
@@ -485,6 +485,12 @@ def _rival_settings(fast: FastSettings) -> FastSettings:
     return fast._replace(given_start=True, judge_last=True, iterations=2 * fast.iterations)
 
 
+def _tie_tol(lp: np.ndarray) -> np.ndarray:
+    """The tolerance within which two log densities are equal: ``1e-9`` relative (at least
+    ``1e-9``)."""
+    return 1e-9 * np.maximum(1.0, np.abs(lp))
+
+
 def _keep_held_modes(held, held_extra, out, extra, fast_rows: np.ndarray, redo: np.ndarray):
     """The screen's ``MULTIMODAL`` rows sent to the robust fallback (a second fit from a rival
     start that did not converge) keep the mode they held where the fallback's result has a lower
@@ -495,14 +501,14 @@ def _keep_held_modes(held, held_extra, out, extra, fast_rows: np.ndarray, redo: 
         ``(out, extra, fast_rows)`` updated."""
     lp_held = np.asarray(held.log_density)[redo]
     lp_new = np.asarray(out.log_density)[redo]
-    tie_tol = 1e-9 * np.maximum(1.0, np.abs(lp_held))
+    tie_tol = _tie_tol(lp_held)
     back = (np.asarray(held.status)[redo] == FitStatus.MULTIMODAL) & np.isfinite(lp_held) & ~(lp_new > lp_held + tie_tol)
     if not back.any():
         return out, extra, fast_rows
     rows = redo[back]
-    out = _set_rows(out, rows, jax.tree_util.tree_map(lambda a: np.asarray(a)[rows], held))
+    out = _set_rows(out, rows, _rows(held, rows))
     if extra is not None:
-        extra = _set_rows(extra, rows, jax.tree_util.tree_map(lambda a: np.asarray(a)[rows], held_extra))
+        extra = _set_rows(extra, rows, _rows(held_extra, rows))
     fast_rows = fast_rows.copy()
     fast_rows[rows] = True
     return out, extra, fast_rows
@@ -526,7 +532,7 @@ def _screen_fallback(out, extra, again, redo, fast_rows, spec, fast: FastSetting
         return out, extra, fast_rows
     sub = sig[rows] if per_gal else sig
     got = _fit_from(np.asarray(out.flat)[rows], rows, fast, images, sig, per_gal, model, model_kwargs, batch_size, opt_level)
-    held = jax.tree_util.tree_map(lambda a: np.asarray(a)[rows], out)  # the robust modes
+    held = _rows(out, rows)  # the robust modes
     stay = np.asarray(got.fit.status) != FitStatus.CONVERGED
     got = _screened_at_held(got, held, stay)
     got, unresolved = _resolve_rivals(got, spec, fast, screen_gap, images[rows], sub, per_gal, model, take_kwargs(model_kwargs, rows),
@@ -536,7 +542,7 @@ def _screen_fallback(out, extra, again, redo, fast_rows, spec, fast: FastSetting
     settled = (status == FitStatus.CONVERGED) | (status == FitStatus.MULTIMODAL)
     keep = settled & (~stay | moved)
     flagged = rows[stay & ~moved & (status == FitStatus.MULTIMODAL)]  # the robust mode, now MULTIMODAL
-    take = jax.tree_util.tree_map(lambda a: np.asarray(a)[keep], got)
+    take = _rows(got, keep)
     out = _set_rows(out, rows[keep], take.fit)
     if flagged.size:
         out_status = np.array(out.status)
@@ -555,7 +561,7 @@ def _screened_at_held(got: FastFit, held, stay: np.ndarray) -> FastFit:
     there: their rival fits then judge the robust mode."""
     if not stay.any():
         return got
-    return got._replace(fit=_set_rows(got.fit, np.flatnonzero(stay), jax.tree_util.tree_map(lambda a: a[stay], held)))
+    return got._replace(fit=_set_rows(got.fit, np.flatnonzero(stay), _rows(held, stay)))
 
 
 def _fit_from(starts: np.ndarray, rows: np.ndarray, fast: FastSettings, images: np.ndarray, sig, per_gal: bool,
@@ -618,7 +624,7 @@ def _resolve_rival(out: FastFit, spec, fast: FastSettings, screen_gap: float, im
         return out, cand
     got = _fit_from(np.asarray(starts)[cand], cand, fast, images, sig, per_gal, model, model_kwargs, batch_size, opt_level)
     lp1 = np.asarray(out.fit.log_density)[cand]
-    tie_tol = 1e-9 * np.maximum(1.0, np.abs(lp1))
+    tie_tol = _tie_tol(lp1)
     # a second fit not yet converged goes on once from its end point
     more = np.flatnonzero(np.asarray(got.fit.status) != FitStatus.CONVERGED)
     if more.size:
@@ -636,7 +642,7 @@ def _resolve_rival(out: FastFit, spec, fast: FastSettings, screen_gap: float, im
     distinct = np.linalg.norm(e1 - e2, axis=1) > 1e-6
     higher = conv2 & (lp2 > lp1 + tie_tol)
     tie = conv2 & distinct & (np.abs(lp2 - lp1) <= tie_tol)
-    out = _set_rows(out, cand[higher], jax.tree_util.tree_map(lambda a: np.asarray(a)[higher], got))
+    out = _set_rows(out, cand[higher], _rows(got, higher))
     unsettled = ~conv2 & ~edge_below
     flag = cand[tie | unsettled]
     status = np.array(out.fit.status)

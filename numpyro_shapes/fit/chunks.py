@@ -145,6 +145,12 @@ def map_chunks(run: Callable, arrays: tuple, batch_size: int, *, threads: int | 
     return jax.tree_util.tree_map(lambda *a: jax.device_put(np.concatenate(a)), *chunks)
 
 
+def _rows(tree, rows: np.ndarray):
+    """Every leaf of ``tree`` at ``rows`` (indices or a mask), as host arrays: the gather that
+    :func:`_set_rows` scatters back (NumPy, for the same reason)."""
+    return jax.tree_util.tree_map(lambda a: np.asarray(a)[rows], tree)
+
+
 def _set_rows(out, rows: np.ndarray, new):
     """Every leaf of ``out`` with ``leaf[rows]`` replaced by ``new``'s, as host arrays.
 
